@@ -1,0 +1,144 @@
+"""A run is a folder: the resolved config, a manifest of stages with their status, each stage's outputs.
+
+Layout (each stage owns one sub-folder):
+
+    RUN/
+      config.json      resolved PipelineConfig of the latest invocation
+      manifest.json    {"data": ..., "stages": {name: {"status", "started", "finished", "seconds", "outputs"}}}
+      geometry/ priors/ semantic/ query/ eval/   per-stage outputs
+      report.md, report.json
+
+A stage is `complete` only after all of its outputs were written (each atomically) and the manifest says
+so; an interrupted stage stays `running` or `interrupted`, so `sadgs run` knows to redo or resume it.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from sadgs.config import PipelineConfig, from_dict, to_dict
+from sadgs.errors import SadgsError
+from sadgs.io import read_json, write_json
+
+STATUSES = ("running", "interrupted", "failed", "complete")
+
+
+@dataclass
+class RunFolder:
+    root: Path
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+
+    # ---- paths -------------------------------------------------------------------------------------
+    def stage_dir(self, stage: str) -> Path:
+        path = self.root / stage
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "manifest.json"
+
+    @property
+    def config_path(self) -> Path:
+        return self.root / "config.json"
+
+    # ---- manifest ----------------------------------------------------------------------------------
+    def manifest(self) -> dict[str, Any]:
+        if not self.manifest_path.exists():
+            return {"stages": {}}
+        return read_json(self.manifest_path)
+
+    def _write_manifest(self, manifest: dict[str, Any]) -> None:
+        write_json(self.manifest_path, manifest)
+
+    def set_data(self, data: Path | str) -> None:
+        manifest = self.manifest()
+        manifest["data"] = str(Path(data).resolve())
+        self._write_manifest(manifest)
+
+    def data_path(self) -> Path:
+        """The scene folder this run was made from (set by the first stage)."""
+        data = self.manifest().get("data")
+        if not data:
+            raise SadgsError(f"{self.manifest_path}: no scene recorded (run `sadgs geometry DATA --out {self.root}` first)")
+        return Path(data)
+
+    def stage_status(self, stage: str) -> str | None:
+        return self.manifest().get("stages", {}).get(stage, {}).get("status")
+
+    def is_complete(self, stage: str) -> bool:
+        """Complete in the manifest and every recorded output still on disk."""
+        entry = self.manifest().get("stages", {}).get(stage)
+        if not entry or entry.get("status") != "complete":
+            return False
+        return all((self.root / rel).exists() for rel in entry.get("outputs", []))
+
+    def require_complete(self, stage: str, hint: str) -> None:
+        if not self.is_complete(stage):
+            raise SadgsError(f"{self.root}: stage '{stage}' is not complete ({hint})")
+
+    def mark(self, stage: str, status: str, **fields: Any) -> None:
+        if status not in STATUSES:
+            raise ValueError(f"unknown stage status {status!r}")
+        manifest = self.manifest()
+        entry = manifest.setdefault("stages", {}).setdefault(stage, {})
+        entry["status"] = status
+        entry.update(fields)
+        self._write_manifest(manifest)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator["StageRecord"]:
+        """Record a stage's status around its work: running → complete | interrupted | failed."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        record = StageRecord(self, name)
+        start = time.time()
+        self.mark(name, "running", started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+        try:
+            yield record
+        except KeyboardInterrupt:
+            self.mark(name, "interrupted", seconds=round(time.time() - start, 3))
+            raise
+        except BaseException:
+            self.mark(name, "failed", seconds=round(time.time() - start, 3))
+            raise
+        self.mark(
+            name,
+            "complete",
+            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            seconds=round(time.time() - start, 3),
+            outputs=sorted(record.outputs),
+            metrics=record.metrics,
+        )
+
+    # ---- config ------------------------------------------------------------------------------------
+    def save_config(self, cfg: PipelineConfig) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_json(self.config_path, to_dict(cfg))
+
+    def load_config(self) -> PipelineConfig:
+        if not self.config_path.exists():
+            raise SadgsError(f"{self.config_path}: not a run folder (no config.json; create one with `sadgs geometry`)")
+        return from_dict(PipelineConfig, read_json(self.config_path))
+
+
+@dataclass
+class StageRecord:
+    """What a stage reports while it runs: the outputs it wrote and its key metrics."""
+
+    run: RunFolder
+    name: str
+
+    def __post_init__(self) -> None:
+        self.outputs: set[str] = set()
+        self.metrics: dict[str, Any] = {}
+
+    def output(self, path: Path) -> Path:
+        """Register an output file (relative to the run root) that must exist for the stage to be complete."""
+        self.outputs.add(str(Path(path).resolve().relative_to(self.run.root.resolve())))
+        return path
