@@ -18,6 +18,6 @@ def test_unknown_command_fails():
 def test_every_command_imports():
     from sadgs.cli import _load
 
-    for spec in COMMANDS.values():
+    for spec, _ in COMMANDS.values():
         cls = _load(spec)
         assert callable(getattr(cls, "run"))

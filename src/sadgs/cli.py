@@ -11,13 +11,13 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import sys
-from typing import Annotated, Any, Sequence, Union
+from typing import Any, Sequence
 
-COMMANDS: dict[str, str] = {
-    "doctor": "sadgs.doctor:DoctorCommand",
-    "inspect": "sadgs.scene.inspect:InspectCommand",
+COMMANDS: dict[str, tuple[str, str]] = {
+    "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
 }
-"""Subcommand name → `module:Class`. A command is listed only once it works end to end."""
+"""Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
+Only the chosen command's module is imported, so `sadgs` starts fast."""
 
 SECTION_NAMES = {f.name for f in dataclasses.fields(__import__("sadgs.config", fromlist=["PipelineConfig"]).PipelineConfig)}
 
@@ -53,29 +53,31 @@ def _default_instance(cls: type, cfg: Any) -> Any:
     return cls(**kwargs)
 
 
-def build_parser_types(preset_name: str) -> Any:
-    import tyro
-
-    from sadgs.config import preset
-
-    cfg = preset(preset_name)
-    variants = []
-    for name, spec in COMMANDS.items():
-        cls = _load(spec)
-        variants.append(Annotated[cls, tyro.conf.subcommand(name, default=_default_instance(cls, cfg), description=(cls.__doc__ or "").strip().splitlines()[0])])
-    return Union[tuple(variants)]  # type: ignore[return-value]
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = ["usage: sadgs COMMAND [options]   (sadgs COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Parse the command line, run the command, and turn user errors into one line and exit code 2."""
     import tyro
 
+    from sadgs.config import preset
     from sadgs.errors import SadgsError
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        raise SystemExit(0 if argv else 2)
+    name, rest = argv[0], argv[1:]
     try:
-        command_type = build_parser_types(_preset_from_argv(argv))
-        command = tyro.cli(command_type, args=argv, prog="sadgs", config=(tyro.conf.FlagConversionOff,))
+        if name not in COMMANDS:
+            raise SadgsError(f"unknown command {name!r} (available: {', '.join(COMMANDS)})")
+        cls = _load(COMMANDS[name][0])
+        default = _default_instance(cls, preset(_preset_from_argv(rest)))
+        command = tyro.cli(cls, default=default, args=rest, prog=f"sadgs {name}", description=COMMANDS[name][1])
         code = command.run()
     except SadgsError as exc:
         print(f"sadgs: error: {exc}", file=sys.stderr)
