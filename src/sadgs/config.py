@@ -156,16 +156,86 @@ class PriorsConfig:
     """2D priors from photos: masks, tracking, descriptions."""
 
     masks: str = "sam2"
-    """`sam2:<checkpoint>`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`."""
+    """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`."""
     describer: str = "file"
     """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`."""
+    video_checkpoint: Optional[str] = None
+    """`<sam2 checkpoint>[,<config>]` of the video predictor when `masks` is `sam:`. Without it, SAM detects
+    on every frame and ids are carried from frame to frame by IoU alone (no propagation)."""
+    device: str = "auto"
+    """Device for SAM/SAM2/Qwen3-VL: `auto` (CUDA when available), `cpu`, `cuda`, `cuda:1`, ..."""
+
+    # ---- automatic mask generation (SAM / SAM2) ----
+    points_per_side: int = 32
+    """Prompt grid per side. 32 (1024 points) finds objects down to ~3% of the image side; crops add smaller."""
+    points_per_batch: int = 64
+    pred_iou_thresh: float = 0.7
+    """Keep masks whose predicted IoU exceeds this. Below SAM's 0.88 default because small objects score
+    lower; LangSplat uses 0.7 for the same reason."""
+    stability_score_thresh: float = 0.85
+    """Keep masks stable under a ±1 logit threshold shift (LangSplat's 0.85; SAM's default 0.95 drops thin
+    and small objects)."""
+    crop_n_layers: int = 1
+    """One layer of 2×2 zoomed crops: each crop sees small objects at twice the resolution."""
+    crop_n_points_downscale_factor: int = 2
+    """Halve the prompt grid in the crop layer (the crops are smaller, so the density stays the same)."""
+    box_nms_thresh: float = 0.7
+    """The generator's own box NMS, within one crop."""
+    min_mask_fraction: float = 1e-4
+    """Drop masks smaller than this fraction of the image (52 px at 544×960): SAM's speckles."""
+    max_mask_fraction: float = 0.9
+    """Drop masks covering more than this fraction of the image: they are the whole frame, not an object."""
+    nms_iou: float = 0.8
+    """Mask NMS: a mask overlapping a higher-scoring kept mask with IoU above this is a duplicate."""
+    nms_containment: float = 0.9
+    """Mask NMS: a mask lying this much inside a higher-scoring kept mask is one of its parts, and would
+    otherwise cut the object into two ids when painted on top."""
+    nms_resolution: int = 256
+    """Overlaps between masks are computed on a grid with this many cells along the longer side
+    (box-averaged), so NMS is a few matrix products whatever the image size."""
+
+    # ---- tracking ----
     detect_every: int = 5
+    """Run the mask generator every k-th frame and propagate with SAM2's video predictor in between (DEVA's 5)."""
     iou_merge: float = 0.5
+    """A detection whose IoU with a track's propagated mask is at least this continues that track."""
+    max_missed_detections: int = 2
+    """A propagated track that no detection confirms this many detection frames in a row is retired: the
+    propagation has drifted onto something the detector does not see as an object."""
+    reentry: bool = True
+    """Give a re-detected object its old id back when it matches a retired track's last appearance by
+    IoU (`iou_merge`). DEVA starts a new id instead, which the paper names as a failure mode."""
+    video_jump_ratio: float = 5.0
+    """The images are treated as not a video (and re-ordered along a nearest-neighbour chain of camera
+    centres) when a step between consecutive camera centres in name order exceeds this many median steps."""
+
+    # ---- descriptions ----
     views_per_track: int = 8
+    """Representative views per track: the trajectory is cut in this many segments, largest view of each."""
+    min_view_pixels: int = 64
+    """Views where a track covers fewer pixels are not shown to the VLM (too small to name)."""
+    crop_context: float = 0.25
+    """The crop is the mask's box grown by this fraction on each side, so the VLM sees the surroundings."""
+    crop_size: int = 448
+    """The crop is resized so that its longer side has this many pixels (Qwen-VL works at 28-px patches)."""
+    outline_color: Tuple[int, int, int] = (255, 0, 255)
+    """The object's contour is drawn in this colour (magenta: rare in photos)."""
+    outline_width: int = 3
     prompt: str = "Name the outlined object in a short noun phrase (at most five words). Answer with the phrase only."
     temperature: float = 0.2
+    max_new_tokens: int = 24
+    max_answer_words: int = 6
+    """Answers with more words than this are not a short noun phrase: recorded in the log, view skipped."""
+    vlm_model: Optional[str] = None
+    """Model name for `openai:` servers; default: $SADGS_VLM_MODEL, else the first model the server lists.
+    The API key is read from $OPENAI_API_KEY only, so that it never lands in a run's config.json."""
     max_retries: int = 4
+    """Retries per request on timeouts, 5xx answers and connection errors."""
     timeout_s: float = 60.0
+    backoff_s: float = 1.0
+    """The n-th retry waits backoff_s · 2^(n-1) seconds."""
+    cache_dir: Optional[str] = None
+    """Where VLM answers are cached (default RUN/priors/vlm_cache); share it between runs to reuse answers."""
 
 
 @dataclass

@@ -1,0 +1,274 @@
+"""Automatic masks per image (SAM2 or the original SAM), deduplicated and painted into one id map.
+
+A generator returns overlapping candidate masks with scores. `masks_to_id_map` turns them into one
+H×W id map without per-pixel Python loops:
+  1. drop speckles and whole-frame masks by area;
+  2. compute all pairwise overlaps at once on a box-averaged grid (`mask_grid`, one matrix product);
+  3. greedy NMS in score order on those matrices: duplicates (IoU) and parts of a kept mask
+     (containment) are suppressed;
+  4. paint the survivors larger first, smaller on top, so that small objects lying on large ones
+     (a cup on a table) keep their pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from sadgs.config import PriorsConfig
+from sadgs.errors import SadgsError, input_error
+
+SAM2_CHECKPOINTS_URL = "https://github.com/facebookresearch/sam2#download-checkpoints"
+SAM_CHECKPOINTS_URL = "https://github.com/facebookresearch/segment-anything#model-checkpoints"
+SAM2_SIZE_CODES = {"tiny": "t", "small": "s", "base_plus": "b+", "large": "l"}
+
+
+# ---- overlaps and NMS ------------------------------------------------------------------------------
+
+
+def mask_grid(masks: np.ndarray, resolution: int) -> np.ndarray:
+    """(N, H, W) bool → (N, cells) float32 coverage fractions on a grid with `resolution` cells along the
+    longer side. Processed in chunks so that memory stays at a few masks at full resolution."""
+    masks = np.asarray(masks, dtype=bool)
+    n, h, w = masks.shape
+    f = max(1, math.ceil(max(h, w) / max(1, resolution)))
+    gh, gw = math.ceil(h / f), math.ceil(w / f)
+    out = np.empty((n, gh * gw), dtype=np.float32)
+    chunk = max(1, (1 << 24) // max(1, gh * gw * f * f))
+    for start in range(0, n, chunk):
+        block = np.zeros((min(chunk, n - start), gh * f, gw * f), dtype=np.float32)
+        block[:, :h, :w] = masks[start : start + chunk]
+        out[start : start + chunk] = block.reshape(-1, gh, f, gw, f).mean(axis=(2, 4)).reshape(-1, gh * gw)
+    return out
+
+
+def grid_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix (len(a), len(b)) between two sets of grids. Self-products stand in for the areas, so a
+    mask has IoU exactly 1 with itself even where grid cells are partly covered."""
+    inter = a @ b.T
+    area_a = np.einsum("ij,ij->i", a, a)[:, None]
+    area_b = np.einsum("ij,ij->i", b, b)[None, :]
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def nms_masks(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
+    """Indices of the masks kept by greedy IoU + containment NMS in descending score order."""
+    n = len(masks)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    grid = mask_grid(masks, cfg.nms_resolution)
+    inter = grid @ grid.T
+    self_area = np.diag(inter).copy()
+    union = self_area[:, None] + self_area[None, :] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    inside = inter / np.maximum(self_area[:, None], 1e-12)  # inside[j, i]: fraction of j lying in i
+    suppressed = np.zeros(n, dtype=bool)
+    keep = []
+    for i in np.argsort(-np.asarray(scores), kind="stable"):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        suppressed |= (iou[i] > cfg.nms_iou) | (inside[:, i] > cfg.nms_containment)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def paint_id_map(masks: np.ndarray, min_pixels: int = 1) -> np.ndarray:
+    """Paint masks into an int32 id map, larger first so smaller ones stay on top; ids 1..K by decreasing
+    area, and masks left with fewer than `min_pixels` visible pixels are dropped."""
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be (N, H, W), got {masks.shape}")
+    n, h, w = masks.shape
+    areas = masks.reshape(n, -1).sum(axis=1)
+    order = np.argsort(-areas, kind="stable")
+    while True:
+        # a mask hidden under smaller ones is dropped and the pass repeated, so what lay beneath shows again
+        id_map = np.zeros((h, w), dtype=np.int32)
+        for rank, index in enumerate(order, start=1):
+            id_map[masks[index]] = rank
+        visible = np.bincount(id_map.ravel(), minlength=len(order) + 1)[1:]
+        if (visible >= max(1, min_pixels)).all():
+            return id_map
+        order = order[visible >= max(1, min_pixels)]
+
+
+def masks_to_id_map(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
+    """Candidate masks (N, H, W) with scores → one deduplicated id map (int32, 0 = background)."""
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be (N, H, W), got {masks.shape}")
+    n, h, w = masks.shape
+    if n == 0:
+        return np.zeros((h, w), dtype=np.int32)
+    min_pixels = max(1, int(round(cfg.min_mask_fraction * h * w)))
+    areas = masks.reshape(n, -1).sum(axis=1)
+    sized = np.flatnonzero((areas >= min_pixels) & (areas <= cfg.max_mask_fraction * h * w))
+    keep = sized[nms_masks(masks[sized], np.asarray(scores)[sized], cfg)]
+    return paint_id_map(masks[keep], min_pixels)
+
+
+def segments(id_map: np.ndarray) -> dict[int, np.ndarray]:
+    """id → boolean mask for every non-zero id of a map."""
+    return {int(i): id_map == i for i in np.unique(id_map) if i != 0}
+
+
+# ---- generators -------------------------------------------------------------------------------------
+
+
+class MaskGenerator(Protocol):
+    def generate(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """uint8 H×W×3 image → (masks (N, H, W) bool, scores (N,))."""
+
+
+def _amg_records_to_arrays(records: list[dict], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    if not records:
+        return np.zeros((0, *shape), dtype=bool), np.zeros(0, dtype=np.float32)
+    masks = np.stack([np.asarray(r["segmentation"], dtype=bool) for r in records])
+    scores = np.asarray([float(r["predicted_iou"]) * float(r["stability_score"]) for r in records], dtype=np.float32)
+    return masks, scores
+
+
+def _amg_kwargs(cfg: PriorsConfig) -> dict:
+    return dict(
+        points_per_side=cfg.points_per_side,
+        points_per_batch=cfg.points_per_batch,
+        pred_iou_thresh=cfg.pred_iou_thresh,
+        stability_score_thresh=cfg.stability_score_thresh,
+        box_nms_thresh=cfg.box_nms_thresh,
+        crop_n_layers=cfg.crop_n_layers,
+        crop_n_points_downscale_factor=cfg.crop_n_points_downscale_factor,
+        output_mode="binary_mask",
+    )
+
+
+@dataclass
+class AmgGenerator:
+    """Wraps SAM's or SAM2's automatic mask generator (same record format)."""
+
+    amg: object
+
+    def generate(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import torch
+
+        with torch.inference_mode():
+            records = self.amg.generate(np.ascontiguousarray(image))  # type: ignore[attr-defined]
+        return _amg_records_to_arrays(records, image.shape[:2])
+
+
+def resolve_device(device: str) -> str:
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def sam2_config_for(checkpoint: Path) -> str:
+    """The packaged SAM2 config that matches a release checkpoint's name (sam2.1_hiera_large.pt → ..._l.yaml)."""
+    stem = checkpoint.stem
+    for size, code in SAM2_SIZE_CODES.items():
+        for version in ("sam2.1", "sam2"):
+            if stem == f"{version}_hiera_{size}":
+                return f"configs/{version}/{version}_hiera_{code}.yaml"
+    raise input_error(
+        checkpoint,
+        "cannot tell which SAM2 config matches this checkpoint name",
+        "name it in the spec: sam2:<checkpoint>,configs/sam2.1/sam2.1_hiera_l.yaml",
+    )
+
+
+def check_sam2_checkpoint(checkpoint: Path) -> None:
+    if not checkpoint.is_file():
+        raise input_error(
+            checkpoint,
+            "SAM2 checkpoint not found",
+            f"download e.g. sam2.1_hiera_large.pt from {SAM2_CHECKPOINTS_URL} and give its path as sam2:<file>",
+        )
+
+
+def build_sam2_model(checkpoint: Path, config: str | None, device: str, *, video: bool = False):
+    """Build SAM2 (image model, or the video predictor) from a checkpoint and config on the user's disk."""
+    check_sam2_checkpoint(checkpoint)
+    config = config or sam2_config_for(checkpoint)
+    try:
+        from hydra.errors import MissingConfigException
+        from sam2.build_sam import build_sam2, build_sam2_video_predictor
+    except ImportError:
+        raise SadgsError("SAM2 masks need the `sam2` package (pip install 'sadgs[sam]')") from None
+    builder = build_sam2_video_predictor if video else build_sam2
+    try:
+        return builder(config, str(checkpoint), device=resolve_device(device))
+    except MissingConfigException:
+        raise SadgsError(
+            f"{config}: not a SAM2 config (use one packaged with sam2, e.g. configs/sam2.1/sam2.1_hiera_l.yaml)"
+        ) from None
+    except (RuntimeError, KeyError) as exc:
+        raise input_error(checkpoint, f"does not match SAM2 config {config} ({str(exc)[:120]})", "pass the matching config") from None
+
+
+def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
+    from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator
+
+    return AmgGenerator(SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg)))
+
+
+def build_sam_model(checkpoint: Path, device: str):
+    """Build the original SAM (ViT-H by default; ViT-L/B when the file name says so) from a checkpoint."""
+    if not checkpoint.is_file():
+        raise input_error(
+            checkpoint, "SAM checkpoint not found", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
+        )
+    try:
+        from segment_anything import sam_model_registry
+    except ImportError:
+        raise SadgsError("SAM masks need the `segment-anything` package (pip install 'sadgs[sam]')") from None
+    arch = next((a for a in ("vit_b", "vit_l", "vit_h") if a in checkpoint.name), "vit_h")
+    try:
+        model = sam_model_registry[arch](checkpoint=str(checkpoint))
+    except (RuntimeError, KeyError) as exc:
+        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({str(exc)[:120]})") from None
+    return model.to(resolve_device(device)).eval()
+
+
+def sam_generator(model, cfg: PriorsConfig) -> AmgGenerator:
+    from segment_anything import SamAutomaticMaskGenerator
+
+    return AmgGenerator(SamAutomaticMaskGenerator(model, **_amg_kwargs(cfg)))
+
+
+@dataclass
+class MaskSpec:
+    """A parsed `--priors.masks` value."""
+
+    kind: str
+    """`sam2`, `sam`, `import-deva` or `import-gg`."""
+    path: Path
+    config: str | None = None
+
+    @property
+    def imported(self) -> bool:
+        return self.kind.startswith("import-")
+
+
+def parse_mask_spec(spec: str) -> MaskSpec:
+    kind, _, rest = spec.partition(":")
+    if kind not in ("sam2", "sam", "import-deva", "import-gg") or not rest:
+        raise SadgsError(
+            f"--priors.masks {spec!r}: expected sam2:<checkpoint>[,<config>], sam:<checkpoint>, "
+            "import-deva:<dir> or import-gg:<dir>"
+        )
+    if kind == "sam2":
+        path, _, config = rest.partition(",")
+        return MaskSpec(kind, Path(path).expanduser(), config or None)
+    return MaskSpec(kind, Path(rest).expanduser())
+
+
+def detect(generator: MaskGenerator, image: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
+    """One image → deduplicated id map."""
+    masks, scores = generator.generate(image)
+    return masks_to_id_map(masks, scores, cfg)

@@ -1,0 +1,216 @@
+"""The priors stage: tracked masks → descriptions → consensus anchors, written into RUN/priors/.
+
+Outputs (registered with the run's manifest, so an interrupted stage is not marked complete):
+    priors/masks/<stem>.png        16-bit track ids at the training resolution, one per training image
+    priors/descriptions.json       descriptions file (track id → [{"view", "text"}])
+    priors/descriptions_log.json   rejected VLM answers, tracks without descriptions, tracking events
+    priors/anchors.json, anchors.safetensors, anchor_similarity.png   (sadgs.priors.anchors)
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from sadgs.config import PipelineConfig, PriorsConfig
+from sadgs.errors import SadgsError, input_error
+from sadgs.io import write_json
+from sadgs.priors.describers import (
+    AnswerCache,
+    build_describer,
+    describe_tracks,
+    descriptions_from_file,
+    outlined_crop,
+    parse_describer_spec,
+    select_views,
+)
+from sadgs.priors.formats import write_descriptions, write_track_mask
+from sadgs.priors.masks import MaskSpec, check_sam2_checkpoint, parse_mask_spec
+from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_maps, import_tracks, track
+from sadgs.runs import RunFolder
+
+
+def check_specs(cfg: PriorsConfig) -> MaskSpec:
+    """Fail fast on bad specs and missing files, before the scene is loaded or a model is built."""
+    spec = parse_mask_spec(cfg.masks)
+    if spec.kind == "sam2":
+        check_sam2_checkpoint(spec.path)
+    elif spec.kind == "sam" and cfg.video_checkpoint:
+        check_sam2_checkpoint(Path(cfg.video_checkpoint.partition(",")[0]).expanduser())
+    elif spec.kind == "sam" and not spec.path.is_file():
+        from sadgs.priors.masks import build_sam_model
+
+        build_sam_model(spec.path, "cpu")  # raises the one-line error naming the file and where to get it
+    elif spec.imported and not spec.path.is_dir():
+        raise input_error(spec.path, "mask folder not found", "give the folder of <image stem>.png masks")
+    describer = parse_describer_spec(cfg.describer)
+    if describer.kind == "file" and not Path(describer.target).is_file():
+        raise input_error(describer.target, "descriptions file not found", "write one or use qwen3-vl:/openai:")
+    return spec
+
+
+def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir: Path) -> tuple[list[np.ndarray], dict[int, int], list[int], dict]:
+    """Track id maps per camera (in the cameras' order), imported id → sadgs id, tracking order, stats."""
+    centers = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
+    order, is_video = frame_order(centers, cfg.video_jump_ratio)
+    stats: dict = {"frame_order": "name" if is_video else "nearest-neighbour chain"}
+    if spec.imported:
+        maps, mapping = import_tracks(
+            spec.path, spec.kind, [Path(c.name).stem for c in cameras], [(c.width, c.height) for c in cameras]
+        )
+        return maps, mapping, order, stats
+
+    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator
+    from sadgs.priors.tracking import Sam2Propagator
+    from sadgs.scene import load_image
+
+    frames = [(np.clip(load_image(cameras[i]), 0, 1) * 255).round().astype(np.uint8) for i in tqdm(order, desc="priors: load images")]
+    detect_every = cfg.detect_every
+    if spec.kind == "sam2":
+        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device), cfg)
+        video = (spec.path, spec.config)
+    else:
+        generator = sam_generator(build_sam_model(spec.path, cfg.device), cfg)
+        video = None
+        if cfg.video_checkpoint:
+            path, _, config = cfg.video_checkpoint.partition(",")
+            video = (Path(path).expanduser(), config or None)
+    if video is not None:
+        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True)
+        propagate = Sam2Propagator(predictor, frames, workdir)
+    else:
+        detect_every = 1
+        propagate = None
+    book = TrackBook.from_config(cfg)
+    bar = tqdm(total=len(frames), desc="priors: track")
+    try:
+        per_frame = track(
+            len(frames),
+            lambda t: list(_segments_list(detect(generator, frames[t], cfg))),
+            propagate if propagate is not None else _carry_previous,
+            book,
+            detect_every,
+            progress=lambda n: (bar.update(n), bar.set_postfix(tracks=book.next_id - 1)),
+        )
+    finally:
+        bar.close()
+        if propagate is not None:
+            propagate.close()
+    h, w = frames[0].shape[:2] if frames else (0, 0)
+    ordered, _ = compact_tracks(id_maps(per_frame, (h, w)))
+    back: list[np.ndarray] = [np.zeros(0)] * len(cameras)
+    for position, camera_index in enumerate(order):
+        back[camera_index] = ordered[position]
+    stats["events"] = {kind: sum(1 for e in book.events if e[1] == kind) for kind in ("new", "merge", "reenter", "retire")}
+    return back, {}, order, stats
+
+
+def _segments_list(id_map: np.ndarray) -> list[np.ndarray]:
+    return [id_map == i for i in np.unique(id_map) if i != 0]
+
+
+def _carry_previous(start: int, masks: dict, n: int) -> list[dict]:
+    """No video predictor: the next frame starts from the previous frame's masks (used with detect_every=1)."""
+    return [dict(masks) for _ in range(n)]
+
+
+def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
+    """Build the priors of one scene into `run`; returns the stage metrics."""
+    from sadgs.scene import load_image, load_scene
+
+    pcfg = cfg.priors
+    spec = check_specs(pcfg)
+    describer_spec = parse_describer_spec(pcfg.describer)
+    scene = load_scene(Path(scene_path), cfg.data)
+    cameras = scene.train_cameras
+    if not cameras:
+        raise SadgsError(f"{scene_path}: no training images")
+    out_dir = run.stage_dir("priors")
+    mask_dir = out_dir / "masks"
+    with run.stage("priors") as record:
+        maps, id_mapping, order, stats = tracked_masks(cameras, spec, pcfg, out_dir)
+        max_id = max((int(m.max()) for m in maps), default=0)
+        if max_id >= 1 << 16:
+            raise SadgsError(f"{spec.path}: track id {max_id} does not fit a 16-bit mask (import DEVA masks with import-deva:)")
+        stems = {Path(c.name).stem for c in cameras}
+        for stale in mask_dir.glob("*.png") if mask_dir.is_dir() else []:
+            if stale.stem not in stems:
+                stale.unlink()
+        for camera, ids in zip(tqdm(cameras, desc="priors: write masks"), maps):
+            record.output(mask_dir / f"{Path(camera.name).stem}.png")
+            write_track_mask(mask_dir / f"{Path(camera.name).stem}.png", ids, bits=16)
+
+        track_ids = sorted({int(v) for m in maps for v in np.unique(m) if v != 0})
+        log: dict = {"tracking": stats, "rejected": []}
+        if describer_spec.kind == "file":
+            descriptions = descriptions_from_file(Path(describer_spec.target), track_ids, id_mapping)
+            asked = cached = 0
+        else:
+            views = representative_views(cameras, maps, order, track_ids, pcfg, load_image)
+            describer = build_describer(describer_spec, pcfg)
+            cache = AnswerCache(Path(pcfg.cache_dir) if pcfg.cache_dir else out_dir / "vlm_cache")
+            with tqdm(total=sum(len(v) for v in views.values()), desc="priors: describe") as bar:
+                result = describe_tracks(views, describer, pcfg, cache, progress=bar.update)
+            descriptions, asked, cached = result.tracks, result.asked, result.cached
+            log["rejected"] = result.log
+        missing = [t for t in track_ids if t not in descriptions]
+        if missing:
+            warnings.warn(f"{len(missing)} of {len(track_ids)} tracks have no description (ids {missing[:10]}); they get no anchor")
+        if not descriptions:
+            raise SadgsError(f"{pcfg.describer}: no track got a usable description (see {out_dir / 'descriptions_log.json'})")
+        write_json(record.output(out_dir / "descriptions_log.json"), log)
+        write_descriptions(record.output(out_dir / "descriptions.json"), descriptions)
+
+        anchors_outputs = build_and_save_anchors(descriptions, cfg, out_dir)
+        for path in anchors_outputs:
+            record.output(path)
+        record.metrics.update(
+            tracks=len(track_ids),
+            described_tracks=len(descriptions),
+            descriptions=sum(len(v) for v in descriptions.values()),
+            rejected_answers=len(log["rejected"]),
+            vlm_requests=asked,
+            vlm_cached=cached,
+            frame_order=stats["frame_order"],
+        )
+        return dict(record.metrics)
+
+
+def representative_views(cameras, maps, order, track_ids, cfg: PriorsConfig, load_image) -> dict[int, list]:
+    """Per track, up to `views_per_track` outlined crops (view name, PIL image), each image loaded once."""
+    if not track_ids:
+        return {}
+    k = max(track_ids) + 1
+    areas = np.stack([np.bincount(maps[i].ravel(), minlength=k)[:k] for i in order])  # (frames in order, ids)
+    wanted: dict[int, list[int]] = {}
+    for track_id in track_ids:
+        positions = select_views(areas[:, track_id], cfg.views_per_track, cfg.min_view_pixels)
+        wanted[track_id] = [order[p] for p in positions]
+    by_camera: dict[int, list[int]] = {}
+    for track_id, camera_indices in wanted.items():
+        for index in camera_indices:
+            by_camera.setdefault(index, []).append(track_id)
+    crops: dict[tuple[int, int], object] = {}
+    for index in tqdm(sorted(by_camera), desc="priors: crops"):
+        image = (np.clip(load_image(cameras[index]), 0, 1) * 255).round().astype(np.uint8)
+        for track_id in by_camera[index]:
+            crops[(track_id, index)] = outlined_crop(image, maps[index] == track_id, cfg)
+    return {t: [(cameras[i].name, crops[(t, i)]) for i in wanted[t]] for t in track_ids if wanted[t]}
+
+
+def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path) -> list[Path]:
+    """Consensus anchors from the descriptions (sadgs.priors.anchors, owned by the encoders module)."""
+    from sadgs.priors import anchors as anchor_module
+    from sadgs.priors.text_encoders import get_text_encoder
+
+    encoder = get_text_encoder(cfg.text_encoder, None)
+    anchors = anchor_module.build_anchors(descriptions, encoder, cfg.anchors)
+    anchor_module.save_anchors(anchors, out_dir)
+    outputs = [out_dir / "anchors.json", out_dir / "anchors.safetensors"]
+    if hasattr(anchor_module, "save_similarity_figure"):
+        outputs.append(anchor_module.save_similarity_figure(anchors, out_dir / "anchor_similarity.png", cfg.anchors))
+    return [p for p in outputs if Path(p).exists()]
