@@ -207,7 +207,8 @@ class PriorsConfig:
     IoU (`iou_merge`). DEVA starts a new id instead, which the paper names as a failure mode."""
     video_jump_ratio: float = 5.0
     """The images are treated as not a video (and re-ordered along a nearest-neighbour chain of camera
-    centres) when a step between consecutive camera centres in name order exceeds this many median steps."""
+    centres) when a step between consecutive camera centres in name order exceeds this many times the
+    median nearest-neighbour distance between centres (which, in a video, is the median step)."""
 
     # ---- descriptions ----
     views_per_track: int = 8

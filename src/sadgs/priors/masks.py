@@ -217,12 +217,16 @@ def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
     return AmgGenerator(SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg)))
 
 
-def build_sam_model(checkpoint: Path, device: str):
-    """Build the original SAM (ViT-H by default; ViT-L/B when the file name says so) from a checkpoint."""
+def check_sam_checkpoint(checkpoint: Path) -> None:
     if not checkpoint.is_file():
         raise input_error(
             checkpoint, "SAM checkpoint not found", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
         )
+
+
+def build_sam_model(checkpoint: Path, device: str):
+    """Build the original SAM (ViT-H by default; ViT-L/B when the file name says so) from a checkpoint."""
+    check_sam_checkpoint(checkpoint)
     try:
         from segment_anything import sam_model_registry
     except ImportError:

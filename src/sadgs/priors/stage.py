@@ -29,7 +29,7 @@ from sadgs.priors.describers import (
     select_views,
 )
 from sadgs.priors.formats import write_descriptions, write_track_mask
-from sadgs.priors.masks import MaskSpec, check_sam2_checkpoint, parse_mask_spec
+from sadgs.priors.masks import MaskSpec, check_sam2_checkpoint, check_sam_checkpoint, parse_mask_spec
 from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_maps, import_tracks, track
 from sadgs.runs import RunFolder
 
@@ -39,12 +39,10 @@ def check_specs(cfg: PriorsConfig) -> MaskSpec:
     spec = parse_mask_spec(cfg.masks)
     if spec.kind == "sam2":
         check_sam2_checkpoint(spec.path)
-    elif spec.kind == "sam" and cfg.video_checkpoint:
-        check_sam2_checkpoint(Path(cfg.video_checkpoint.partition(",")[0]).expanduser())
-    elif spec.kind == "sam" and not spec.path.is_file():
-        from sadgs.priors.masks import build_sam_model
-
-        build_sam_model(spec.path, "cpu")  # raises the one-line error naming the file and where to get it
+    elif spec.kind == "sam":
+        check_sam_checkpoint(spec.path)
+        if cfg.video_checkpoint:
+            check_sam2_checkpoint(Path(cfg.video_checkpoint.partition(",")[0]).expanduser())
     elif spec.imported and not spec.path.is_dir():
         raise input_error(spec.path, "mask folder not found", "give the folder of <image stem>.png masks")
     describer = parse_describer_spec(cfg.describer)

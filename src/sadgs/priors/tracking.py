@@ -12,8 +12,9 @@ The association (`TrackBook`, `track`) is pure: it sees masks and two callables,
 synthetic sequences without SAM2.
 
 Frame order: capture (name) order when the camera centres move smoothly in that order; otherwise (a step
-between consecutive centres above `video_jump_ratio` median steps, i.e. the photos are not a video) a
-greedy nearest-neighbour chain through the camera centres, starting at the first image by name.
+between consecutive centres above `video_jump_ratio` times the median nearest-neighbour distance, which
+in a video is the median step: the photos are not a video) a greedy nearest-neighbour chain through the
+camera centres, starting at the first image by name.
 """
 
 from __future__ import annotations
@@ -45,12 +46,13 @@ def frame_order(centers: np.ndarray, jump_ratio: float) -> tuple[list[int], bool
     if n < 3:
         return list(range(n)), True
     steps = np.linalg.norm(np.diff(centers, axis=0), axis=1)
-    median = float(np.median(steps))
-    if median <= 0:
-        median = float(steps.mean())
-    if median <= 0 or steps.max() <= jump_ratio * median:
-        return list(range(n)), True
     distances = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
+    np.fill_diagonal(distances, np.inf)
+    typical = float(np.median(distances.min(axis=1)))  # in a video: the median step between frames
+    if typical <= 0:
+        typical = float(np.median(steps))
+    if typical <= 0 or steps.max() <= jump_ratio * typical:
+        return list(range(n)), True
     visited = np.zeros(n, dtype=bool)
     order = [0]
     visited[0] = True
