@@ -16,3 +16,12 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is absent")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def minilm_encoder():
+    """The default text encoder, loaded once per test session (about 6 s)."""
+    from sadgs.config import TextEncoderConfig
+    from sadgs.priors.text_encoders import get_text_encoder
+
+    return get_text_encoder(TextEncoderConfig(name="minilm"), None)
