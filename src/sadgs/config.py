@@ -90,11 +90,14 @@ class TextEncoderConfig:
 class AnchorConfig:
     """Consensus anchors (paper §SAD)."""
 
-    tau: float = 0.80
-    """Keep a description when cos(z, mean) > tau. Chosen for unit text embeddings of short noun phrases:
-    synonyms and attribute variants of one object sit at 0.8-0.95 from their mean, while a neighbour's
-    name or a background word sits below 0.75 once it is a minority of the views, so 0.80 drops the
-    outliers and keeps the paraphrases; the paper does not publish its value."""
+    tau: float = 0.70
+    """Keep a description when cos(z, mean) > tau. Measured for the default encoder (MiniLM) with
+    `benchmarks/anchor_tau.py` (8 objects × 40 draws of 10 descriptions, 20% outliers): paraphrases sit at
+    0.76-0.95 from their mean (5th-95th percentile), a neighbour's name at 0.32-0.59 and a background word
+    at 0.31-0.50. At 0.70, 98% of paraphrases are kept and 99.7% of neighbours / 100% of background words
+    dropped; 0.80 drops 13% of good paraphrases for no extra outlier rejection. The paper does not publish
+    its value. CLIP text space is typically more compressed (unrelated phrases sit closer; not measured
+    here, no CLIP weights offline): rerun the benchmark with `--encoder openclip:...` before using CLIP."""
     similarity_mark: float = 0.70
     """Anchor pairs above this cosine are marked in the ambiguity figure (the paper's 0.70)."""
 
