@@ -1,0 +1,126 @@
+"""Query relevancy (paper §Querying, LangSplat's rule) and its fast path through the projection head.
+
+r = min_i exp(f·q/T) / (exp(f·q/T) + exp(f·c_i/T)) with f L2-normalised, q the query embedding and c_i the
+canonical phrases (object, things, stuff, texture). Each pairwise softmax equals sigmoid((f·q − f·c_i)/T),
+and sigmoid is increasing, so r = sigmoid((f·q − max_i f·c_i)/T): no exponentials overflow.
+
+Fast path. With φ(F) = W2 h + b2 and h = ReLU(W1 F + b1), relevancy only needs the five dot products
+φ·e = h·(W2ᵀe) + b2·e and the norm ‖φ‖² = hᵀ(W2ᵀW2)h + 2(W2ᵀb2)·h + ‖b2‖². Folding W2 into the five
+vectors and the norm into a 128×128 quadratic form replaces the 128→D layer (D = 512 for CLIP) per pixel.
+"""
+
+from __future__ import annotations
+
+from typing import Union
+
+import numpy as np
+import torch
+
+from sadgs.semantic.head import ProjectionHead
+
+ArrayLike = Union[np.ndarray, torch.Tensor]
+
+CHUNK = 1 << 16
+"""Pixels or Gaussians decoded at once: bounds the memory of the D-dim (or 128-dim) intermediates."""
+
+
+def _as_tensor(x: ArrayLike, like: torch.Tensor | None = None) -> torch.Tensor:
+    t = torch.as_tensor(x)
+    if like is not None:
+        t = t.to(device=like.device)
+    return t.float()
+
+
+def _margin_to_relevancy(query_dot: torch.Tensor, canonical_dots: torch.Tensor, scale: torch.Tensor | float) -> torch.Tensor:
+    """sigmoid((f·q − max_i f·c_i)/T), the stable form of the min over pairwise softmaxes."""
+    return torch.sigmoid((query_dot - canonical_dots.max(dim=-1).values) * scale)
+
+
+def relevancy(features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> ArrayLike:
+    """Relevancy of projected features (..., D) to one query (D,) against canonical phrases (C, D).
+
+    Features are L2-normalised here; `query` and `canonical` are expected to be unit text embeddings.
+    Returns the same type as `features` (numpy in → numpy out), shape (...).
+    """
+    is_numpy = isinstance(features, np.ndarray)
+    f = _as_tensor(features)
+    q = _as_tensor(query, f)
+    c = _as_tensor(canonical, f)
+    f = f / f.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    out = _margin_to_relevancy(f @ q, f @ c.T, 1.0 / temperature)
+    return out.cpu().numpy() if is_numpy else out
+
+
+@torch.no_grad()
+def relevancy_full(head: ProjectionHead, features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> torch.Tensor:
+    """Reference path: φ(F) to D dims, then `relevancy`. Features (..., d) → (...), decoded in chunks."""
+    param = next(head.parameters())
+    f = _as_tensor(features, param)
+    flat = f.reshape(-1, f.shape[-1])
+    q, c = _as_tensor(query, param), _as_tensor(canonical, param)
+    out = torch.cat([relevancy(head(flat[i : i + CHUNK]), q, c, temperature) for i in range(0, len(flat), CHUNK)])
+    return out.reshape(f.shape[:-1])
+
+
+class FoldedQuery:
+    """φ's last layer folded into the query and canonical vectors, and the norm into a quadratic form.
+
+    `queries` may be one embedding (D,) or several (Q, D); calling the object on features (..., d) returns
+    relevancy (...) for one query or (Q, ...) for several, sharing h and the norm between queries.
+    """
+
+    def __init__(self, head: ProjectionHead, queries: ArrayLike, canonical: ArrayLike, temperature: float) -> None:
+        param = next(head.parameters())
+        q = _as_tensor(queries, param)
+        self.single = q.ndim == 1
+        q = q.reshape(-1, q.shape[-1])
+        c = _as_tensor(canonical, param)
+        if q.shape[-1] != head.out_dim or c.shape[-1] != head.out_dim:
+            raise ValueError(f"text embeddings are {q.shape[-1]}-d but the head projects to {head.out_dim}-d")
+        with torch.no_grad():
+            w2, b2 = head.fc2.weight.detach().float(), head.fc2.bias.detach().float()  # (D, H), (D,)
+            vectors = torch.cat([q, c])  # (Q + C, D)
+            self.folded = (vectors @ w2).T.contiguous()  # (H, Q + C): W2ᵀe per vector
+            self.offsets = vectors @ b2  # (Q + C,): b2·e
+            self.gram = (w2.T @ w2).contiguous()  # (H, H)
+            self.linear = 2.0 * (w2.T @ b2)  # (H,)
+            self.constant = float(b2 @ b2)
+        self.head = head
+        self.n_queries = q.shape[0]
+        self.temperature = temperature
+
+    @torch.no_grad()
+    def _decode(self, flat: torch.Tensor) -> torch.Tensor:
+        h = self.head.hidden(flat)  # (n, H)
+        dots = torch.addmm(self.offsets, h, self.folded)  # (n, Q + C)
+        norm2 = ((h @ self.gram) * h).sum(-1) + h @ self.linear + self.constant
+        scale = norm2.clamp_min(1e-24).rsqrt() / self.temperature  # normalising f divides every dot by ‖φ‖
+        q_dots, c_dots = dots[:, : self.n_queries], dots[:, self.n_queries :]
+        return _margin_to_relevancy(q_dots, c_dots[:, None, :], scale[:, None]).T  # (Q, n)
+
+    def __call__(self, features: ArrayLike) -> torch.Tensor:
+        param = self.folded
+        f = _as_tensor(features, param)
+        flat = f.reshape(-1, f.shape[-1])
+        out = torch.cat([self._decode(flat[i : i + CHUNK]) for i in range(0, len(flat), CHUNK)], dim=1)
+        out = out.reshape(self.n_queries, *f.shape[:-1])
+        return out[0] if self.single else out
+
+
+def segment(rel: ArrayLike, foreground_threshold: float) -> ArrayLike:
+    """The query's mask: relevancy above f_fg (pixels or Gaussians)."""
+    return rel > foreground_threshold
+
+
+def localize(rel: ArrayLike) -> tuple[int, int]:
+    """(row, col) of the most relevant pixel of an H×W map (the protocol smooths before calling this)."""
+    rel_np = rel.detach().cpu().numpy() if isinstance(rel, torch.Tensor) else np.asarray(rel)
+    row, col = np.unravel_index(int(np.argmax(rel_np)), rel_np.shape)
+    return int(row), int(col)
+
+
+def localize_3d(gaussian_rel: ArrayLike, means: ArrayLike) -> np.ndarray:
+    """3D position of the most relevant Gaussian (paper §Querying, 3D localization)."""
+    rel_np = gaussian_rel.detach().cpu().numpy() if isinstance(gaussian_rel, torch.Tensor) else np.asarray(gaussian_rel)
+    means_np = means.detach().cpu().numpy() if isinstance(means, torch.Tensor) else np.asarray(means)
+    return means_np[int(np.argmax(rel_np))].astype(np.float64)
