@@ -7,7 +7,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+SHARED_DATA = next(
+    (parent / "shared" / "data" for parent in REPO.parents if (parent / "shared" / "data").is_dir()),
+    REPO.parent / "shared" / "data",
+)
+"""The nearest `shared/data` above the checkout (../shared from a clone, ../../shared from a worktree)."""
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,10 @@ PresetName = Literal["paper", "demo"]
 
 @dataclass
 class DataConfig:
-    """How a scene is read: resolution and the train/test split."""
+    """How a scene is read: format, resolution and the train/test split."""
+
+    format: Literal["auto", "colmap", "llff", "transforms"] = "auto"
+    """Scene format; `auto` picks COLMAP for `sparse/0`, LLFF for `poses_bounds.npy`, else `transforms.json`."""
 
     downscale: int = 1
     """Divide the image resolution by this factor (uses `images_N` when present, else resizes in memory)."""
@@ -24,6 +27,9 @@ class DataConfig:
     """Hold out every N-th image (sorted by name) for testing: the LLFF convention. 0 = no test views."""
     test_list: Optional[Tuple[str, ...]] = None
     """Explicit test image names; overrides `test_every`."""
+    missing_images: Literal["error", "skip"] = "error"
+    """An image listed by the poses but absent on disk: `error`, or `skip` the camera (instant-ngp's fox
+    lists frames its repository no longer ships)."""
     max_cache_gb: float = 8.0
     """Refuse to cache more than this many GiB of training images in memory."""
 

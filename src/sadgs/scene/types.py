@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal, Optional, Tuple
 
 import numpy as np
 
@@ -25,6 +25,14 @@ class Camera:
     height: int
     image_path: Path
     split: Split = "train"
+    distortion: Optional[np.ndarray] = None
+    """OpenCV (k1, k2, p1, p2, k3) of the file on disk, or None. `K` and the size are those of the
+    undistorted pinhole image that `load_image` returns (it removes the distortion)."""
+    depth_range: Optional[Tuple[float, float]] = None
+    """(near, far) scene depth from LLFF `poses_bounds.npy`, when the format has it."""
+    source_model: str = "PINHOLE"
+    """Camera model of the source (COLMAP model name; LLFF is PINHOLE; transforms.json is OPENCV when it
+    has distortion), reported by `sadgs inspect`."""
 
     @property
     def center(self) -> np.ndarray:
