@@ -7,7 +7,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+SHARED_DATA = next(
+    (parent / "shared" / "data" for parent in REPO.parents if (parent / "shared" / "data").is_dir()),
+    REPO.parent / "shared" / "data",
+)
+"""The nearest `shared/data` above the checkout (../shared from a clone, ../../shared from a worktree)."""
 
 
 @pytest.fixture(scope="session")
@@ -16,3 +20,12 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is absent")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def minilm_encoder():
+    """The default text encoder, loaded once per test session (about 6 s)."""
+    from sadgs.config import TextEncoderConfig
+    from sadgs.priors.text_encoders import get_text_encoder
+
+    return get_text_encoder(TextEncoderConfig(name="minilm"), None)

@@ -16,7 +16,10 @@ PresetName = Literal["paper", "demo"]
 
 @dataclass
 class DataConfig:
-    """How a scene is read: resolution and the train/test split."""
+    """How a scene is read: format, resolution and the train/test split."""
+
+    format: Literal["auto", "colmap", "llff", "transforms"] = "auto"
+    """Scene format; `auto` picks COLMAP for `sparse/0`, LLFF for `poses_bounds.npy`, else `transforms.json`."""
 
     downscale: int = 1
     """Divide the image resolution by this factor (uses `images_N` when present, else resizes in memory)."""
@@ -24,6 +27,9 @@ class DataConfig:
     """Hold out every N-th image (sorted by name) for testing: the LLFF convention. 0 = no test views."""
     test_list: Optional[Tuple[str, ...]] = None
     """Explicit test image names; overrides `test_every`."""
+    missing_images: Literal["error", "skip"] = "error"
+    """An image listed by the poses but absent on disk: `error`, or `skip` the camera (instant-ngp's fox
+    lists frames its repository no longer ships)."""
     max_cache_gb: float = 8.0
     """Refuse to cache more than this many GiB of training images in memory."""
 
@@ -90,11 +96,14 @@ class TextEncoderConfig:
 class AnchorConfig:
     """Consensus anchors (paper §SAD)."""
 
-    tau: float = 0.80
-    """Keep a description when cos(z, mean) > tau. Chosen for unit text embeddings of short noun phrases:
-    synonyms and attribute variants of one object sit at 0.8-0.95 from their mean, while a neighbour's
-    name or a background word sits below 0.75 once it is a minority of the views, so 0.80 drops the
-    outliers and keeps the paraphrases; the paper does not publish its value."""
+    tau: float = 0.70
+    """Keep a description when cos(z, mean) > tau. Measured for the default encoder (MiniLM) with
+    `benchmarks/anchor_tau.py` (8 objects × 40 draws of 10 descriptions, 20% outliers): paraphrases sit at
+    0.76-0.95 from their mean (5th-95th percentile), a neighbour's name at 0.32-0.59 and a background word
+    at 0.31-0.50. At 0.70, 98% of paraphrases are kept and 99.7% of neighbours / 100% of background words
+    dropped; 0.80 drops 13% of good paraphrases for no extra outlier rejection. The paper does not publish
+    its value. CLIP text space is typically more compressed (unrelated phrases sit closer; not measured
+    here, no CLIP weights offline): rerun the benchmark with `--encoder openclip:...` before using CLIP."""
     similarity_mark: float = 0.70
     """Anchor pairs above this cosine are marked in the ambiguity figure (the paper's 0.70)."""
 

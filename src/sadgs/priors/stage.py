@@ -205,10 +205,10 @@ def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Pat
     from sadgs.priors import anchors as anchor_module
     from sadgs.priors.text_encoders import get_text_encoder
 
+    # the encoder caches what it downloads or builds next to the run's other priors
+
     encoder = get_text_encoder(cfg.text_encoder, None)
     anchors = anchor_module.build_anchors(descriptions, encoder, cfg.anchors)
     anchor_module.save_anchors(anchors, out_dir)
-    outputs = [out_dir / "anchors.json", out_dir / "anchors.safetensors"]
-    if hasattr(anchor_module, "save_similarity_figure"):
-        outputs.append(anchor_module.save_similarity_figure(anchors, out_dir / "anchor_similarity.png", cfg.anchors))
-    return [p for p in outputs if Path(p).exists()]
+    anchor_module.plot_anchor_similarity(anchors, out_dir / "anchor_similarity.png", cfg.anchors.similarity_mark)
+    return [out_dir / "anchors.json", out_dir / "anchors.safetensors", out_dir / "anchor_similarity.png"]
