@@ -168,6 +168,9 @@ class PriorsConfig:
     """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`."""
     describer: str = "file"
     """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`."""
+    sam2_image_size: Optional[int] = None
+    """Run SAM2 at this input size instead of its config's 1024 (a multiple of 64): faster and coarser,
+    for small GPUs or CPUs. None keeps the released model's resolution."""
     video_checkpoint: Optional[str] = None
     """`<sam2 checkpoint>[,<config>]` of the video predictor when `masks` is `sam:`. Without it, SAM detects
     on every frame and ids are carried from frame to frame by IoU alone (no propagation)."""

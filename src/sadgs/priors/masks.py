@@ -160,6 +160,11 @@ class AmgGenerator:
         return _amg_records_to_arrays(records, image.shape[:2])
 
 
+def _first_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[0] if lines else type(exc).__name__)[:160]
+
+
 def resolve_device(device: str) -> str:
     if device != "auto":
         return device
@@ -191,7 +196,23 @@ def check_sam2_checkpoint(checkpoint: Path) -> None:
         )
 
 
-def build_sam2_model(checkpoint: Path, config: str | None, device: str, *, video: bool = False):
+def sam2_resolution_overrides(image_size: int | None) -> list[str]:
+    """Hydra overrides that run SAM2 at another input size (the memory attention's RoPE grid follows)."""
+    if image_size is None:
+        return []
+    if image_size % 64 or image_size < 128:
+        raise SadgsError(f"--priors.sam2-image-size {image_size}: must be a multiple of 64, at least 128")
+    grid = image_size // 16
+    return [
+        f"++model.image_size={image_size}",
+        f"++model.memory_attention.layer.self_attention.feat_sizes=[{grid},{grid}]",
+        f"++model.memory_attention.layer.cross_attention.feat_sizes=[{grid},{grid}]",
+    ]
+
+
+def build_sam2_model(
+    checkpoint: Path, config: str | None, device: str, *, video: bool = False, image_size: int | None = None
+):
     """Build SAM2 (image model, or the video predictor) from a checkpoint and config on the user's disk."""
     check_sam2_checkpoint(checkpoint)
     config = config or sam2_config_for(checkpoint)
@@ -202,19 +223,25 @@ def build_sam2_model(checkpoint: Path, config: str | None, device: str, *, video
         raise SadgsError("SAM2 masks need the `sam2` package (pip install 'sadgs[sam]')") from None
     builder = build_sam2_video_predictor if video else build_sam2
     try:
-        return builder(config, str(checkpoint), device=resolve_device(device))
+        return builder(
+            config, str(checkpoint), device=resolve_device(device), hydra_overrides_extra=sam2_resolution_overrides(image_size)
+        )
     except MissingConfigException:
         raise SadgsError(
             f"{config}: not a SAM2 config (use one packaged with sam2, e.g. configs/sam2.1/sam2.1_hiera_l.yaml)"
         ) from None
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"does not match SAM2 config {config} ({str(exc)[:120]})", "pass the matching config") from None
+        raise input_error(checkpoint, f"does not match SAM2 config {config} ({_first_line(exc)})", "pass the matching config") from None
 
 
 def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
     from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator
 
-    return AmgGenerator(SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg)))
+    amg = SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg))
+    # SAM2ImagePredictor hard-codes the feature sizes of a 1024-px input; derive them from the model's size
+    side = model.image_size // 4
+    amg.predictor._bb_feat_sizes = [(side, side), (side // 2, side // 2), (side // 4, side // 4)]
+    return AmgGenerator(amg)
 
 
 def check_sam_checkpoint(checkpoint: Path) -> None:
@@ -235,7 +262,7 @@ def build_sam_model(checkpoint: Path, device: str):
     try:
         model = sam_model_registry[arch](checkpoint=str(checkpoint))
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({str(exc)[:120]})") from None
+        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({_first_line(exc)})") from None
     return model.to(resolve_device(device)).eval()
 
 

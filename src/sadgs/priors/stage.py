@@ -69,7 +69,7 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
     frames = [(np.clip(load_image(cameras[i]), 0, 1) * 255).round().astype(np.uint8) for i in tqdm(order, desc="priors: load images")]
     detect_every = cfg.detect_every
     if spec.kind == "sam2":
-        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device), cfg)
+        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device, image_size=cfg.sam2_image_size), cfg)
         video = (spec.path, spec.config)
     else:
         generator = sam_generator(build_sam_model(spec.path, cfg.device), cfg)
@@ -78,7 +78,7 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
             path, _, config = cfg.video_checkpoint.partition(",")
             video = (Path(path).expanduser(), config or None)
     if video is not None:
-        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True)
+        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True, image_size=cfg.sam2_image_size)
         propagate = Sam2Propagator(predictor, frames, workdir)
     else:
         detect_every = 1
