@@ -8,7 +8,7 @@ import pytest
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.masks import build_sam2_model, detect, sam2_generator
+from sadgs.priors.masks import build_sam2_model
 from sadgs.priors.tracking import Sam2Propagator, TrackBook, id_maps, track
 
 torch = pytest.importorskip("torch")
@@ -40,18 +40,6 @@ def random_checkpoint(tmp_path_factory):
     return path
 
 
-def test_random_sam2_generates_an_id_map(random_checkpoint):
-    model = build_sam2_model(random_checkpoint, None, "cpu", image_size=SIZE)  # config inferred from the name
-    cfg = PriorsConfig(**PERMISSIVE, min_mask_fraction=1e-3)
-    rng = np.random.default_rng(0)
-    image = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
-    image[10:30, 10:40] = [250, 20, 20]
-    ids = detect(sam2_generator(model, cfg), image, cfg)
-    assert ids.shape == (48, 64) and ids.dtype == np.int32
-    assert ids.max() >= 1
-    assert set(np.unique(ids)) == set(range(ids.max() + 1))  # compact ids 0..K
-
-
 def test_a_checkpoint_for_another_config_is_a_one_line_error(random_checkpoint):
     with pytest.raises(SadgsError, match="does not match SAM2 config") as err:
         build_sam2_model(random_checkpoint, "configs/sam2.1/sam2.1_hiera_s.yaml", "cpu")
@@ -79,3 +67,27 @@ def test_random_sam2_video_predictor_propagates_three_frames(random_checkpoint, 
     maps = id_maps(frames_out, (32, 48))
     assert maps[0].max() == 2 and all(m.shape == (32, 48) for m in maps)
     assert not list(tmp_path.iterdir())  # the JPEG folder is removed
+
+
+def test_stage_tracks_a_small_scene_with_random_sam2(random_checkpoint, tmp_path):
+    """The stage's SAM2 path end to end: detection every 5 frames, propagation, compact ids per camera."""
+    import importlib.util
+    from pathlib import Path
+
+    from sadgs.config import DataConfig
+    from sadgs.priors.masks import parse_mask_spec
+    from sadgs.priors.stage import tracked_masks
+    from sadgs.scene import load_scene
+
+    spec_ = importlib.util.spec_from_file_location("sam2_scene_builders", Path(__file__).parents[1] / "scene" / "scene_builders.py")
+    builders = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(builders)
+    root = builders.pinhole_colmap_scene(tmp_path / "scene", n=7, size=(48, 32))
+    cameras = load_scene(root, DataConfig(test_every=0)).cameras
+    cfg = PriorsConfig(**PERMISSIVE, sam2_image_size=SIZE, device="cpu", masks=f"sam2:{random_checkpoint}")
+    maps, mapping, order, stats = tracked_masks(cameras, parse_mask_spec(cfg.masks), cfg, tmp_path)
+    assert len(maps) == 7 and all(m.shape == (32, 48) and m.dtype == np.int32 for m in maps)
+    assert mapping == {} and sorted(order) == list(range(7))
+    assert maps[0].max() >= 1 and stats["events"]["new"] >= 1
+    ids = sorted({int(v) for m in maps for v in np.unique(m) if v})
+    assert ids == list(range(1, len(ids) + 1))
