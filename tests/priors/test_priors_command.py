@@ -122,5 +122,6 @@ def test_smoke_bird_with_imported_tracks_and_hand_descriptions(shared_data, tmp_
     anchors = json.loads((run_dir / "priors" / "anchors.json").read_text())
     assert anchors["ids"] == [3, 8]
     assert (run_dir / "priors" / "anchor_similarity.png").stat().st_size > 1000
+    assert (run_dir / "priors" / "tracks_preview.png").stat().st_size > 1000
     metrics = run.manifest()["stages"]["priors"]["metrics"]
     assert metrics["tracks"] == 2 and metrics["described_tracks"] == 2

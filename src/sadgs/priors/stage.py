@@ -4,6 +4,7 @@ Outputs (registered with the run's manifest, so an interrupted stage is not mark
     priors/masks/<stem>.png        16-bit track ids at the training resolution, one per training image
     priors/descriptions.json       descriptions file (track id → [{"view", "text"}])
     priors/descriptions_log.json   rejected VLM answers, tracks without descriptions, tracking events
+    priors/tracks_preview.png      a few views with their track ids in colour
     priors/anchors.json, anchors.safetensors, anchor_similarity.png   (sadgs.priors.anchors)
 """
 
@@ -83,7 +84,7 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
     else:
         detect_every = 1
         propagate = None
-    book = TrackBook.from_config(cfg)
+    book = TrackBook.from_config(cfg, frames[0].shape[0] * frames[0].shape[1])
     bar = tqdm(total=len(frames), desc="priors: track")
     try:
         per_frame = track(
@@ -142,6 +143,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
             record.output(mask_dir / f"{Path(camera.name).stem}.png")
             write_track_mask(mask_dir / f"{Path(camera.name).stem}.png", ids, bits=16)
 
+        plot_tracks(cameras, maps, order, load_image, record.output(out_dir / "tracks_preview.png"))
         track_ids = sorted({int(v) for m in maps for v in np.unique(m) if v != 0})
         log: dict = {"tracking": stats, "rejected": []}
         if describer_spec.kind == "file":
@@ -198,6 +200,41 @@ def representative_views(cameras, maps, order, track_ids, cfg: PriorsConfig, loa
         for track_id in by_camera[index]:
             crops[(track_id, index)] = outlined_crop(image, maps[index] == track_id, cfg)
     return {t: [(cameras[i].name, crops[(t, i)]) for i in wanted[t]] for t in track_ids if wanted[t]}
+
+
+def plot_tracks(cameras, maps, order, load_image, path: Path, n_views: int = 8) -> None:
+    """Views spread along the tracking order with their track ids in colour: one look shows whether ids
+    stay the same across views."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sadgs.io import atomic_path
+
+    picks = [order[int(round(p))] for p in np.linspace(0, len(order) - 1, min(n_views, len(order)))]
+    palette = np.random.default_rng(0).uniform(0.2, 1.0, size=(max(int(m.max()) for m in maps) + 1, 3))
+    palette[0] = 0
+    cols = min(4, len(picks))
+    rows = -(-len(picks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows * cameras[0].height / cameras[0].width + 0.4), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, index in zip(axes.ravel(), picks):
+        ids = maps[index]
+        image = np.clip(load_image(cameras[index]), 0, 1)
+        overlay = np.where(ids[..., None] > 0, 0.45 * image + 0.55 * palette[ids], image)
+        ax.imshow(overlay)
+        for track_id in np.unique(ids):
+            ys, xs = np.nonzero(ids == track_id)
+            if track_id and len(ys) > 0.002 * ids.size:
+                ax.text(xs.mean(), ys.mean(), str(track_id), color="white", fontsize=7, ha="center", va="center")
+        ax.set_title(cameras[index].name, fontsize=8)
+    fig.suptitle(f"tracked ids in {len(picks)} of {len(order)} views (same colour = same track)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path) -> list[Path]:

@@ -85,8 +85,10 @@ class TrackBook:
     """(frame, "new" | "merge" | "reenter" | "retire", track id): what happened, for tests and the log."""
 
     @classmethod
-    def from_config(cls, cfg: PriorsConfig) -> "TrackBook":
-        return cls(cfg.iou_merge, cfg.max_missed_detections, cfg.reentry, grid_resolution=cfg.nms_resolution)
+    def from_config(cls, cfg: PriorsConfig, image_pixels: int) -> "TrackBook":
+        """A track left with fewer pixels than the smallest detection (`min_mask_fraction`) has vanished."""
+        min_pixels = max(1, int(round(cfg.min_mask_fraction * image_pixels)))
+        return cls(cfg.iou_merge, cfg.max_missed_detections, cfg.reentry, min_pixels, cfg.nms_resolution)
 
     def _retire(self, frame: int, track_id: int) -> None:
         self.missed.pop(track_id, None)
