@@ -125,3 +125,26 @@ def test_smoke_bird_with_imported_tracks_and_hand_descriptions(shared_data, tmp_
     assert (run_dir / "priors" / "tracks_preview.png").stat().st_size > 1000
     metrics = run.manifest()["stages"]["priors"]["metrics"]
     assert metrics["tracks"] == 2 and metrics["described_tracks"] == 2
+
+
+def test_openai_descriptions_through_the_stage_and_a_free_rerun(small_scene, tmp_path):
+    from test_priors_describers import FakeVLM
+
+    run_dir = tmp_path / "run"
+    args = [
+        "priors", small_scene, "--out", run_dir, "--preset", "demo",
+        "--priors.masks", f"import-gg:{small_scene / 'object_mask'}", "--priors.vlm-model", "m",
+        "--priors.views-per-track", "3", "--priors.min-view-pixels", "4", "--priors.timeout-s", "5",
+    ]
+    with FakeVLM([("text", "Wooden bird."), ("text", "a bird"), ("text", "I cannot tell what this is")] + [("text", "table")] * 3) as server:
+        assert sadgs(*args, "--priors.describer", f"openai:{server.url}") == 0
+        assert len(server.requests) == 6
+        assert sadgs(*args, "--priors.describer", f"openai:{server.url}") == 0
+        assert len(server.requests) == 6  # every answer came from the cache
+    descriptions = read_descriptions(run_dir / "priors" / "descriptions.json")
+    assert [e["text"] for e in descriptions[3]] == ["wooden bird", "a bird"]
+    assert [e["text"] for e in descriptions[8]] == ["table"] * 3
+    log = json.loads((run_dir / "priors" / "descriptions_log.json").read_text())
+    assert [r["rejected"] for r in log["rejected"]] == ["not a noun phrase"]
+    metrics = RunFolder(run_dir).manifest()["stages"]["priors"]["metrics"]
+    assert metrics["vlm_requests"] == 0 and metrics["vlm_cached"] == 6 and metrics["rejected_answers"] == 1
