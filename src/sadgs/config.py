@@ -183,7 +183,7 @@ class PriorsConfig:
     points_per_batch: int = 64
     pred_iou_thresh: float = 0.7
     """Keep masks whose predicted IoU exceeds this. Below SAM's 0.88 default because small objects score
-    lower; LangSplat uses 0.7 for the same reason."""
+    lower (LangSplat also uses 0.7)."""
     stability_score_thresh: float = 0.85
     """Keep masks stable under a ±1 logit threshold shift (LangSplat's 0.85; SAM's default 0.95 drops thin
     and small objects)."""

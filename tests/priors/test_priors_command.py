@@ -76,6 +76,12 @@ def test_missing_checkpoint_is_one_line_before_any_work(small_scene, tmp_path, c
     errors = error_lines(capsys.readouterr().err)
     assert code == 2 and len(errors) == 1 and "/nope/sam2.1_hiera_large.pt" in errors[0] and "download" in errors[0]
     assert not (tmp_path / "run" / "manifest.json").exists()
+    code = sadgs(
+        "priors", small_scene, "--out", tmp_path / "run",
+        "--priors.masks", f"import-gg:{small_scene / 'object_mask'}", "--priors.describer", f"qwen3-vl:{tmp_path}",
+    )
+    assert code == 2 and "no Qwen3-VL weights" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "manifest.json").exists()
 
 
 def test_descriptions_for_unknown_tracks_are_rejected(small_scene, tmp_path, capsys):

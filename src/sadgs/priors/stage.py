@@ -49,6 +49,10 @@ def check_specs(cfg: PriorsConfig) -> MaskSpec:
     describer = parse_describer_spec(cfg.describer)
     if describer.kind == "file" and not Path(describer.target).is_file():
         raise input_error(describer.target, "descriptions file not found", "write one or use qwen3-vl:/openai:")
+    if describer.kind == "qwen3-vl" and not (Path(describer.target).expanduser() / "config.json").is_file():
+        raise input_error(
+            describer.target, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder"
+        )
     return spec
 
 
