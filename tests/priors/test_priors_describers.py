@@ -156,6 +156,13 @@ def test_openai_backend_good_and_malformed_answers_are_cached(tmp_path, monkeypa
     assert same_crops.asked == 0 and same_crops.tracks == {5: [{"view": "000.jpg", "text": "coffee mug"}]}
 
 
+def test_answers_in_content_parts_are_joined(tmp_path):
+    cfg = quick_cfg(vlm_model="m")
+    parts = {"choices": [{"message": {"content": [{"type": "text", "text": "potted "}, {"type": "text", "text": "plant"}]}}]}
+    with FakeVLM([("json", parts)]) as server:
+        assert OpenAIDescriber(server.url, cfg).ask(b"png", "p", 0.0) == "potted plant"
+
+
 def test_rerun_costs_nothing(tmp_path):
     views = {1: crops(2)}
     cache = AnswerCache(tmp_path / "cache")

@@ -189,9 +189,12 @@ class OpenAIDescriber:
         }
         answer = self._request("/chat/completions", payload)
         try:
-            return answer["choices"][0]["message"]["content"]
+            content = answer["choices"][0]["message"]["content"]
         except (TypeError, KeyError, IndexError):
             return answer if not isinstance(answer, str) else {"unparsed": answer[:200]}
+        if isinstance(content, list) and all(isinstance(p, dict) and isinstance(p.get("text"), str) for p in content):
+            return "".join(p["text"] for p in content)  # servers that answer in content parts
+        return content
 
 
 class QwenVLDescriber:
