@@ -30,19 +30,28 @@ SAM2_SIZE_CODES = {"tiny": "t", "small": "s", "base_plus": "b+", "large": "l"}
 # ---- overlaps and NMS ------------------------------------------------------------------------------
 
 
+def grid_cell(shape: tuple[int, int], resolution: int) -> int:
+    """Side in pixels of the square grid cells that give `resolution` cells along the longer side."""
+    return max(1, math.ceil(max(shape) / max(1, resolution)))
+
+
 def mask_grid(masks: np.ndarray, resolution: int) -> np.ndarray:
     """(N, H, W) bool → (N, cells) float32 coverage fractions on a grid with `resolution` cells along the
-    longer side. Processed in chunks so that memory stays at a few masks at full resolution."""
+    longer side (box sums with torch's pooling, in chunks so memory stays at a few full-size masks).
+    Border cells that overhang the image count their outside pixels as empty."""
+    import torch
+    import torch.nn.functional as F
+
     masks = np.asarray(masks, dtype=bool)
     n, h, w = masks.shape
-    f = max(1, math.ceil(max(h, w) / max(1, resolution)))
+    f = grid_cell((h, w), resolution)
     gh, gw = math.ceil(h / f), math.ceil(w / f)
     out = np.empty((n, gh * gw), dtype=np.float32)
-    chunk = max(1, (1 << 24) // max(1, gh * gw * f * f))
+    chunk = max(1, (1 << 24) // max(1, h * w))
     for start in range(0, n, chunk):
-        block = np.zeros((min(chunk, n - start), gh * f, gw * f), dtype=np.float32)
-        block[:, :h, :w] = masks[start : start + chunk]
-        out[start : start + chunk] = block.reshape(-1, gh, f, gw, f).mean(axis=(2, 4)).reshape(-1, gh * gw)
+        block = torch.from_numpy(masks[start : start + chunk]).to(torch.float32)[:, None]
+        sums = F.avg_pool2d(block, f, stride=f, ceil_mode=True, divisor_override=1)
+        out[start : start + chunk] = (sums / (f * f)).reshape(len(block), -1).numpy()
     return out
 
 
@@ -58,10 +67,15 @@ def grid_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def nms_masks(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
     """Indices of the masks kept by greedy IoU + containment NMS in descending score order."""
-    n = len(masks)
+    return nms_grids(mask_grid(masks, cfg.nms_resolution), scores, cfg)
+
+
+def nms_grids(grid: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
+    """`nms_masks` on precomputed grids: all overlaps from one matrix product, then a greedy pass over
+    the masks (one vector operation per mask, none per pixel)."""
+    n = len(grid)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    grid = mask_grid(masks, cfg.nms_resolution)
     inter = grid @ grid.T
     self_area = np.diag(inter).copy()
     union = self_area[:, None] + self_area[None, :] - inter
@@ -106,9 +120,10 @@ def masks_to_id_map(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) ->
     if n == 0:
         return np.zeros((h, w), dtype=np.int32)
     min_pixels = max(1, int(round(cfg.min_mask_fraction * h * w)))
-    areas = masks.reshape(n, -1).sum(axis=1)
-    sized = np.flatnonzero((areas >= min_pixels) & (areas <= cfg.max_mask_fraction * h * w))
-    keep = sized[nms_masks(masks[sized], np.asarray(scores)[sized], cfg)]
+    grid = mask_grid(masks, cfg.nms_resolution)
+    areas = grid.sum(axis=1, dtype=np.float64) * grid_cell((h, w), cfg.nms_resolution) ** 2  # exact pixel counts
+    sized = np.flatnonzero((areas >= min_pixels - 0.5) & (areas <= cfg.max_mask_fraction * h * w))
+    keep = sized[nms_grids(grid[sized], np.asarray(scores)[sized], cfg)]
     return paint_id_map(masks[keep], min_pixels)
 
 
