@@ -1,0 +1,380 @@
+"""The scene spec: one YAML file with the objects, the camera orbit, the image size and every noise rate.
+
+The spec is data, not a hyperparameter set: other scenes come from other specs. It is read into the
+dataclasses below; every unknown key, missing value or wrong type is a one-line error naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from sadgs.errors import input_error
+
+DEFAULT_SPEC = Path(__file__).with_name("tabletop.yaml")
+
+SHAPES = {
+    "sphere": ("radius",),
+    "ellipsoid": ("radii",),
+    "box": ("size",),
+    "cylinder": ("radius", "height"),
+    "cone": ("r_bottom", "r_top", "height"),
+    "torus": ("major", "minor"),
+    "bowl": ("radius", "thickness"),
+}
+"""Primitive shape → its required size fields (all in the part's local frame, metres)."""
+
+TEXTURES = ("solid", "wood", "stripes", "noise", "faces", "cube")
+
+
+@dataclass
+class TextureSpec:
+    """A procedural texture, evaluated at the surface point in the part's local frame."""
+
+    kind: str = "solid"
+    """solid | wood (stripes with wobble along local x) | stripes (two colours along `axis`) | noise
+    (value noise modulating `color`) | faces (`color` on the sides, `top`/`bottom` on caps) | cube
+    (a 3×3 sticker cube: one of `colors` per face, dark lines between the stickers)."""
+    color: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    color2: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    """Second colour of `wood` and `stripes`."""
+    top: Optional[tuple[float, float, float]] = None
+    bottom: Optional[tuple[float, float, float]] = None
+    colors: tuple[tuple[float, float, float], ...] = ()
+    """Six face colours of `cube`, in the order +x, -x, +y, -y, +z, -z."""
+    period: float = 0.04
+    """Stripe period (metres) of `wood` and `stripes`; feature size of `noise`."""
+    axis: int = 2
+    """Local axis (0, 1, 2) along which `stripes` alternate."""
+    amount: float = 0.15
+    """Relative brightness variation of `noise` and `wood`."""
+
+
+@dataclass
+class PartSpec:
+    """One analytic primitive of an object, placed by `center` and `rotate` (degrees, applied x then y then z)."""
+
+    shape: str
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: Optional[float] = None
+    radii: Optional[tuple[float, float, float]] = None
+    size: Optional[tuple[float, float, float]] = None
+    """Full edge lengths of a box."""
+    height: Optional[float] = None
+    """Cylinders and cones rise from z = 0 to z = height in the local frame."""
+    r_bottom: Optional[float] = None
+    r_top: Optional[float] = None
+    major: Optional[float] = None
+    minor: Optional[float] = None
+    thickness: Optional[float] = None
+    """Wall thickness of a bowl: a spherical shell of outer `radius` below its rim plane z = 0."""
+    texture: TextureSpec = field(default_factory=TextureSpec)
+
+
+@dataclass
+class ObjectSpec:
+    name: str
+    """Identifier used in the spec (id switches, re-entry) and in tracks.json."""
+    query: str
+    """The open-vocabulary query text: the category in the LERF labels."""
+    parts: tuple[PartSpec, ...]
+    phrases: tuple[str, ...]
+    """What a VLM would call it from different views: synonyms, attribute variants, partial views."""
+    wrong_attribute: tuple[str, ...] = ()
+    """Descriptions with one attribute wrong (outliers), e.g. "a blue mug" for the red mug."""
+
+
+@dataclass
+class ImageSpec:
+    width: int = 160
+    height: int = 120
+    fov_x_deg: float = 55.0
+    supersample: int = 3
+    """RGB is the mean of supersample × supersample rays per pixel; ids and depth use the pixel centre."""
+
+
+@dataclass
+class OrbitSpec:
+    """Cameras on a hemisphere around `look_at`, in trajectory order."""
+
+    views: int = 60
+    radius: float = 0.9
+    look_at: tuple[float, float, float] = (0.0, 0.0, 0.04)
+    elevation_deg: tuple[float, float] = (32.0, 62.0)
+    """The elevation swings between these two values, `elevation_cycles` times per trajectory."""
+    elevation_cycles: float = 2.0
+    azimuth_start_deg: float = 0.0
+    turns: float = 1.0
+    """Azimuth sweep in full turns over the trajectory (views are spaced evenly, the last one before 360°)."""
+
+
+@dataclass
+class LightSpec:
+    direction: tuple[float, float, float] = (0.4, -0.3, 1.0)
+    """Direction towards the light (world, z up)."""
+    ambient: float = 0.35
+    diffuse: float = 0.75
+    sky_top: tuple[float, float, float] = (0.62, 0.74, 0.9)
+    sky_bottom: tuple[float, float, float] = (0.88, 0.9, 0.93)
+
+
+@dataclass
+class TableSpec:
+    """The table: a box whose top face is z = 0. Its pixels are background (id 0), as trackers give."""
+
+    size: tuple[float, float, float] = (3.0, 3.0, 0.05)
+    texture: TextureSpec = field(default_factory=lambda: TextureSpec(kind="wood"))
+
+
+@dataclass
+class SparseSpec:
+    points: int = 4000
+    """Surface points sampled at random pixel centres of random views, before dropping short tracks."""
+    min_track: int = 2
+    """Keep a point only when this many images see it (SfM triangulates from two or more)."""
+
+
+@dataclass
+class LabelSpec:
+    min_area_px: int = 16
+    """An object enters a frame's LERF label only with at least this many visible pixels."""
+
+
+@dataclass
+class LeakageSpec:
+    enabled: bool = True
+    frame_fraction: float = 0.30
+    """Fraction of the frames (exactly round(fraction · views), chosen at random) with leakage."""
+    grow_px: tuple[int, int] = (2, 5)
+    """Each mask grows by a random integer number of pixels in this range into its neighbours' pixels."""
+
+
+@dataclass
+class IdSwitchSpec:
+    enabled: bool = True
+    pairs: tuple[tuple[str, str], ...] = ()
+    """Pairs of adjacent objects (by name) whose track ids swap over one contiguous run each."""
+    run_fraction: float = 0.15
+
+
+@dataclass
+class ReentrySpec:
+    enabled: bool = True
+    object: str = "auto"
+    """Object (by name) that gets a new track id when it becomes visible again after leaving the view
+    (no visible pixel: out of frame or fully occluded); `auto` picks the first object that leaves and returns."""
+
+
+@dataclass
+class MissedSpec:
+    enabled: bool = True
+    rate: float = 0.05
+    """Fraction of the visible (frame, track) instances dropped to background (exactly round(rate · n))."""
+
+
+@dataclass
+class SpuriousSpec:
+    enabled: bool = True
+    blobs_per_frame: float = 0.5
+    """Mean of the Poisson number of blobs per frame."""
+    radius_px: tuple[int, int] = (2, 4)
+
+
+@dataclass
+class TrackerSpec:
+    """Failure modes of SAM + DEVA tracking, applied in this order: switches, leakage, misses, spurious."""
+
+    min_instance_px: int = 1
+    """A track takes part in a frame (and can be dropped) when it has at least this many pixels."""
+    leakage: LeakageSpec = field(default_factory=LeakageSpec)
+    id_switch: IdSwitchSpec = field(default_factory=IdSwitchSpec)
+    reentry: ReentrySpec = field(default_factory=ReentrySpec)
+    missed: MissedSpec = field(default_factory=MissedSpec)
+    spurious: SpuriousSpec = field(default_factory=SpuriousSpec)
+
+
+@dataclass
+class DescriptionSpec:
+    views_per_track: int = 8
+    outlier_rate: float = 0.20
+    """Fraction of all descriptions (exactly round(rate · n), chosen at random) replaced by an outlier."""
+    outlier_kinds: tuple[str, ...] = ("neighbour", "background", "wrong_attribute")
+    background_words: tuple[str, ...] = ("table", "wooden table", "background", "tablecloth")
+
+
+@dataclass
+class SceneSpec:
+    scene: str
+    """Scene name: the folder under `label/`."""
+    objects: tuple[ObjectSpec, ...]
+    image: ImageSpec = field(default_factory=ImageSpec)
+    orbit: OrbitSpec = field(default_factory=OrbitSpec)
+    light: LightSpec = field(default_factory=LightSpec)
+    table: TableSpec = field(default_factory=TableSpec)
+    sparse: SparseSpec = field(default_factory=SparseSpec)
+    labels: LabelSpec = field(default_factory=LabelSpec)
+    tracker: TrackerSpec = field(default_factory=TrackerSpec)
+    descriptions: DescriptionSpec = field(default_factory=DescriptionSpec)
+
+
+OUTLIER_KINDS = ("neighbour", "background", "wrong_attribute")
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Turn parsed YAML into the annotated type, or raise a ValueError naming the key."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union:
+        inner = [a for a in args if a is not type(None)]
+        return None if value is None else _convert(inner[0], value, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a mapping, got {value!r}")
+        return _build(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported spec type {tp}")
+
+
+def _build(cls: type, data: dict, where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(names)})")
+    kwargs = {}
+    for name, f in names.items():
+        key = f"{where}.{name}" if where else name
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], key)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
+            raise ValueError(f"{key}: missing")
+    return cls(**kwargs)
+
+
+def _validate(spec: SceneSpec) -> None:
+    """Checks that the types alone do not express; raises ValueError naming the key."""
+    if not 8 <= len(spec.objects) <= 254:
+        raise ValueError(f"objects: expected 8 to 254 objects, got {len(spec.objects)}")
+    names = [o.name for o in spec.objects]
+    for i, obj in enumerate(spec.objects):
+        if names.index(obj.name) != i:
+            raise ValueError(f"objects[{i}].name: {obj.name!r} is used twice")
+        if not obj.parts:
+            raise ValueError(f"objects[{i}].parts: an object needs at least one part")
+        if not obj.phrases:
+            raise ValueError(f"objects[{i}].phrases: an object needs at least one phrase")
+        for j, part in enumerate(obj.parts):
+            where = f"objects[{i}].parts[{j}]"
+            if part.shape not in SHAPES:
+                raise ValueError(f"{where}.shape: unknown {part.shape!r} (use one of {', '.join(SHAPES)})")
+            for key in SHAPES[part.shape]:
+                if getattr(part, key) is None:
+                    raise ValueError(f"{where}.{key}: required for a {part.shape}")
+            _validate_texture(part.texture, f"{where}.texture")
+    _validate_texture(spec.table.texture, "table.texture")
+    img = spec.image
+    if img.width < 8 or img.height < 8 or not 1 <= img.supersample <= 8 or not 1.0 < img.fov_x_deg < 170.0:
+        raise ValueError("image: need width, height >= 8, supersample in 1..8 and fov_x_deg in (1, 170)")
+    if spec.orbit.views < 2 or spec.orbit.radius <= 0:
+        raise ValueError("orbit: need views >= 2 and radius > 0")
+    lo, hi = spec.orbit.elevation_deg
+    if not 0.0 < lo <= hi < 90.0:
+        raise ValueError("orbit.elevation_deg: need 0 < low <= high < 90")
+    tracker = spec.tracker
+    for key, rate in [
+        ("tracker.leakage.frame_fraction", tracker.leakage.frame_fraction),
+        ("tracker.id_switch.run_fraction", tracker.id_switch.run_fraction),
+        ("tracker.missed.rate", tracker.missed.rate),
+        ("descriptions.outlier_rate", spec.descriptions.outlier_rate),
+    ]:
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"{key}: {rate} is not in [0, 1]")
+    if tracker.spurious.blobs_per_frame < 0:
+        raise ValueError("tracker.spurious.blobs_per_frame: must be >= 0")
+    for key, (a, b) in [("tracker.leakage.grow_px", tracker.leakage.grow_px), ("tracker.spurious.radius_px", tracker.spurious.radius_px)]:
+        if not 1 <= a <= b:
+            raise ValueError(f"{key}: need 1 <= low <= high, got [{a}, {b}]")
+    for k, (a, b) in enumerate(tracker.id_switch.pairs):
+        for name in (a, b):
+            if name not in names:
+                raise ValueError(f"tracker.id_switch.pairs[{k}]: no object named {name!r}")
+        if a == b:
+            raise ValueError(f"tracker.id_switch.pairs[{k}]: an object cannot swap with itself")
+    if tracker.reentry.object != "auto" and tracker.reentry.object not in names:
+        raise ValueError(f"tracker.reentry.object: no object named {tracker.reentry.object!r} (or use auto)")
+    for kind in spec.descriptions.outlier_kinds:
+        if kind not in OUTLIER_KINDS:
+            raise ValueError(f"descriptions.outlier_kinds: unknown {kind!r} (use {', '.join(OUTLIER_KINDS)})")
+    if spec.descriptions.views_per_track < 1:
+        raise ValueError("descriptions.views_per_track: must be >= 1")
+
+
+def _validate_texture(tex: TextureSpec, where: str) -> None:
+    if tex.kind not in TEXTURES:
+        raise ValueError(f"{where}.kind: unknown {tex.kind!r} (use one of {', '.join(TEXTURES)})")
+    if tex.kind == "cube" and len(tex.colors) != 6:
+        raise ValueError(f"{where}.colors: a cube texture needs 6 face colours")
+    if tex.period <= 0:
+        raise ValueError(f"{where}.period: must be > 0")
+
+
+def spec_from_dict(data: Any) -> SceneSpec:
+    """Build and validate a spec from parsed YAML; raises ValueError naming the offending key."""
+    if not isinstance(data, dict):
+        raise ValueError("the spec must be a mapping at the top level")
+    spec = _build(SceneSpec, data, "")
+    _validate(spec)
+    return spec
+
+
+def load_spec(path: Path | str | None = None) -> SceneSpec:
+    """Read a scene spec (YAML); `None` reads the default tabletop spec shipped with sadgs."""
+    import yaml
+
+    path = Path(path) if path is not None else DEFAULT_SPEC
+    if not path.is_file():
+        raise input_error(path, "spec file not found", "pass an existing YAML file to --spec, or omit --spec for the default")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        problem = str(exc).replace("\n", " ")
+        raise input_error(path, f"not valid YAML ({problem})", "fix the spec file") from None
+    try:
+        return spec_from_dict(data)
+    except ValueError as exc:
+        raise input_error(path, str(exc), "fix the spec file") from None
+
+
+def spec_to_dict(spec: SceneSpec) -> dict:
+    """The spec as plain data, recorded next to the generated scene."""
+    return dataclasses.asdict(spec)
+
+
+__all__ = ["SceneSpec", "ObjectSpec", "PartSpec", "TextureSpec", "load_spec", "spec_from_dict", "spec_to_dict", "DEFAULT_SPEC"]

@@ -1,0 +1,206 @@
+"""Tracker masks as SAM + DEVA would give them: exact instance ids turned into noisy track ids.
+
+Failure modes, applied in this order, each with its own random stream (switching one off leaves the
+others unchanged):
+1. track ids are a random permutation of 1..255 (DEVA's short ids), not the ground-truth ids;
+2. re-entry: one object gets a new track id when it becomes visible again after leaving the view;
+3. identity switches: each listed pair of objects swaps track ids over one contiguous run of frames;
+4. boundary leakage: in a fraction of the frames every mask grows a few pixels into its neighbours;
+5. missed detections: a fraction of the (frame, track) instances is dropped to background;
+6. spurious fragments: small discs with a visible track's id on ground-truth background.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from sadgs.scene.synthetic.spec import SceneSpec
+
+
+class SpecError(ValueError):
+    """The spec asks for something this scene cannot give (reported against the spec file)."""
+
+
+@dataclass
+class Track:
+    track_id: int
+    object_id: int
+    """Ground-truth object the track follows (outside identity-switch runs)."""
+    first_frame: int
+    last_frame: int
+
+
+@dataclass
+class TrackerOutput:
+    masks: list[np.ndarray]
+    """Per frame, H×W uint8 track ids (0 = background)."""
+    tracks: list[Track]
+    frames: list[dict] = field(default_factory=list)
+    """Per-frame noise record (see `noise_report`)."""
+    events: dict = field(default_factory=dict)
+    """Frame-level choices: leak frames, switch runs, the re-entry, dropped instances."""
+
+
+def _reentry(spec: SceneSpec, visible: np.ndarray) -> tuple[int, int] | None:
+    """(object index, first frame after its return) for the re-entry failure, or None when disabled."""
+    cfg = spec.tracker.reentry
+    if not cfg.enabled:
+        return None
+    names = [o.name for o in spec.objects]
+    candidates = range(len(names)) if cfg.object == "auto" else [names.index(cfg.object)]
+    for k in candidates:
+        seen = np.flatnonzero(visible[:, k])
+        if seen.size == 0:
+            continue
+        returns = [f for f in range(seen[0] + 1, len(visible)) if visible[f, k] and not visible[f - 1, k]]
+        if returns:
+            return k, returns[0]
+    which = "no object" if cfg.object == "auto" else f"object {cfg.object!r}"
+    raise SpecError(f"tracker.reentry: {which} never leaves the view and comes back along this orbit (pick another object or set enabled: false)")
+
+
+def _switch_runs(spec: SceneSpec, visible: np.ndarray, rng: np.random.Generator) -> list[dict]:
+    cfg = spec.tracker.id_switch
+    n = len(visible)
+    if not cfg.enabled or cfg.run_fraction <= 0:
+        return []
+    length = max(1, int(round(cfg.run_fraction * n)))
+    names = [o.name for o in spec.objects]
+    runs = []
+    for a_name, b_name in cfg.pairs:
+        a, b = names.index(a_name), names.index(b_name)
+        both = visible[:, a] & visible[:, b]
+        starts = [s for s in range(n - length + 1) if both[s : s + length].all()]
+        start = int(rng.choice(starts)) if starts else int(rng.integers(0, n - length + 1))
+        runs.append({"objects": [a_name, b_name], "first_frame": start, "last_frame": start + length - 1, "a": a, "b": b})
+    return runs
+
+
+def _leak(mask: np.ndarray, rng: np.random.Generator, grow: tuple[int, int]) -> int:
+    """Grow every track's region by a random number of pixels in `grow` into other tracks' pixels, in place.
+    A pixel goes to the nearest foreign track whose grown region covers it. Returns the pixels changed."""
+    present = [int(t) for t in np.unique(mask) if t != 0]
+    best = np.full(mask.shape, np.inf)
+    winner = np.zeros(mask.shape, dtype=mask.dtype)
+    for track in present:
+        reach = int(rng.integers(grow[0], grow[1] + 1))
+        dist = ndimage.distance_transform_edt(mask != track)
+        take = (mask != 0) & (mask != track) & (dist <= reach) & (dist < best)
+        best[take] = dist[take]
+        winner[take] = track
+    changed = winner != 0
+    mask[changed] = winner[changed]
+    return int(changed.sum())
+
+
+def _disc(shape: tuple[int, int], row: int, col: int, radius: int) -> np.ndarray:
+    rr, cc = np.ogrid[: shape[0], : shape[1]]
+    return (rr - row) ** 2 + (cc - col) ** 2 <= radius * radius
+
+
+def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> TrackerOutput:
+    """Turn exact per-frame object ids (0 = background, 1..K) into noisy 8-bit tracker masks."""
+    cfg = spec.tracker
+    n_frames, n_objects = len(gt_ids), len(spec.objects)
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 0x7AC4]).spawn(6)]
+    rng_ids, rng_switch, rng_leak, rng_miss, rng_spur, _ = streams
+
+    area = np.stack([np.bincount(ids.ravel(), minlength=n_objects + 1)[1:] for ids in gt_ids])
+    visible = area >= max(1, cfg.min_instance_px)
+
+    reentry = _reentry(spec, visible)
+    pool = rng_ids.choice(np.arange(1, 256), size=n_objects + (reentry is not None), replace=False)
+    track_of = np.tile(pool[:n_objects], (n_frames, 1))  # track_of[f, k]: track id of object k in frame f
+    owner = {int(pool[k]): k + 1 for k in range(n_objects)}
+    if reentry is not None:
+        k, frame = reentry
+        track_of[frame:, k] = pool[n_objects]
+        owner[int(pool[n_objects])] = k + 1
+
+    runs = _switch_runs(spec, visible, rng_switch)
+    for run in runs:
+        sl = slice(run["first_frame"], run["last_frame"] + 1)
+        a, b = run["a"], run["b"]
+        track_of[sl, a], track_of[sl, b] = track_of[sl, b].copy(), track_of[sl, a].copy()
+
+    masks = []
+    for f, ids in enumerate(gt_ids):
+        lut = np.concatenate([[0], track_of[f]]).astype(np.uint8)
+        masks.append(lut[ids])
+
+    leak_cfg = cfg.leakage
+    n_leak = int(round(leak_cfg.frame_fraction * n_frames)) if leak_cfg.enabled else 0
+    leak_frames = sorted(int(f) for f in rng_leak.choice(n_frames, size=n_leak, replace=False))
+    leaked = np.zeros(n_frames, dtype=np.int64)
+    for f in leak_frames:
+        leaked[f] = _leak(masks[f], rng_leak, leak_cfg.grow_px)
+
+    instances = [(f, int(t)) for f, m in enumerate(masks) for t, c in zip(*np.unique(m, return_counts=True)) if t != 0 and c >= cfg.min_instance_px]
+    n_drop = int(round(cfg.missed.rate * len(instances))) if cfg.missed.enabled else 0
+    dropped = sorted(instances[i] for i in rng_miss.choice(len(instances), size=n_drop, replace=False))
+    for f, t in dropped:
+        masks[f][masks[f] == t] = 0
+
+    sp = cfg.spurious
+    spurious_px = np.zeros(n_frames, dtype=np.int64)
+    spurious_blobs = np.zeros(n_frames, dtype=np.int64)
+    for f in range(n_frames):
+        n_blobs = int(rng_spur.poisson(sp.blobs_per_frame)) if sp.enabled else 0
+        background = np.flatnonzero(gt_ids[f].ravel() == 0)
+        for _ in range(n_blobs):
+            present = [int(t) for t in np.unique(masks[f]) if t != 0]
+            radius = int(rng_spur.integers(sp.radius_px[0], sp.radius_px[1] + 1))
+            centre = int(rng_spur.choice(background)) if background.size else -1
+            track = int(rng_spur.choice(present)) if present else 0
+            if centre < 0 or track == 0:
+                continue
+            blob = _disc(masks[f].shape, *divmod(centre, masks[f].shape[1]), radius) & (gt_ids[f] == 0) & (masks[f] == 0)
+            masks[f][blob] = track
+            spurious_px[f] += int(blob.sum())
+            spurious_blobs[f] += 1
+
+    owner_lut = np.zeros(256, dtype=np.int64)
+    for t, k in owner.items():
+        owner_lut[t] = k
+    dropped_by_frame: dict[int, list[int]] = {}
+    for f, t in dropped:
+        dropped_by_frame.setdefault(f, []).append(t)
+    frames = []
+    for f, (ids, mask) in enumerate(zip(gt_ids, masks)):
+        fg = ids > 0
+        wrong = fg & (owner_lut[mask] != ids)
+        switched = [int(track_of[f, k]) for k in range(n_objects) if visible[f, k] and owner[int(track_of[f, k])] != k + 1]
+        frames.append(
+            {
+                "frame": f,
+                "leakage": f in leak_frames,
+                "leaked_px": int(leaked[f]),
+                "switched_instances": len(switched),
+                "switched_tracks": switched,
+                "dropped_instances": len(dropped_by_frame.get(f, [])),
+                "dropped_tracks": dropped_by_frame.get(f, []),
+                "spurious_blobs": int(spurious_blobs[f]),
+                "spurious_px": int(spurious_px[f]),
+                "foreground_px": int(fg.sum()),
+                "wrong_foreground_px": int(wrong.sum()),
+                "wrong_foreground_fraction": float(wrong.sum() / max(1, fg.sum())),
+            }
+        )
+
+    tracks = []
+    for t, k in sorted(owner.items()):
+        in_frames = [f for f in range(n_frames) if (masks[f] == t).any()]
+        tracks.append(Track(t, k, min(in_frames, default=-1), max(in_frames, default=-1)))
+    events = {
+        "leak_frames": leak_frames,
+        "switch_runs": [{key: v for key, v in r.items() if key not in ("a", "b")} for r in runs],
+        "reentry": None
+        if reentry is None
+        else {"object": spec.objects[reentry[0]].name, "frame": reentry[1], "old_track": int(pool[reentry[0]]), "new_track": int(pool[n_objects])},
+        "instances": len(instances),
+        "dropped": [[f, t] for f, t in dropped],
+    }
+    return TrackerOutput(masks, tracks, frames, events)
