@@ -193,7 +193,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
     write_descriptions(tmp / "descriptions.json", descriptions)
 
     objects_json = [
-        {"object_id": k, "name": o.name, "query": o.query, "tracks": [t.track_id for t in tracker.tracks if t.object_id == k]}
+        {"object_id": k, "name": o.name, "query": o.query, "tracks": [t.track_id for t in sorted(tracker.tracks, key=lambda t: t.first_frame) if t.object_id == k]}
         for k, o in enumerate(spec.objects, start=1)
     ]
     tracks_json = {

@@ -267,7 +267,7 @@ _IMPLICIT: dict[str, Callable[[PartSpec, np.ndarray], np.ndarray]] = {
 }
 
 
-def _bound_radius(part: PartSpec) -> float:
+def bound_radius_of(part: PartSpec) -> float:
     """Radius of a sphere around the local origin that contains the part."""
     if part.shape == "sphere":
         return part.radius
@@ -289,7 +289,7 @@ def build_primitives(spec: SceneSpec) -> list[Primitive]:
     table = PartSpec(shape="box", center=(0.0, 0.0, -size[2] / 2), size=size, texture=spec.table.texture)
     parts = [(0, table)] + [(i + 1, part) for i, obj in enumerate(spec.objects) for part in obj.parts]
     return [
-        Primitive(part.shape, oid, np.asarray(part.center, dtype=np.float64), rotation_xyz(part.rotate), part, _bound_radius(part))
+        Primitive(part.shape, oid, np.asarray(part.center, dtype=np.float64), rotation_xyz(part.rotate), part, bound_radius_of(part))
         for oid, part in parts
     ]
 
