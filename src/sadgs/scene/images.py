@@ -247,7 +247,8 @@ def assemble_scene(
 
 
 def load_image(camera: Camera) -> np.ndarray:
-    """The camera's photo as float32 H×W×3 in [0, 1] at camera.width×height, resized and undistorted as needed."""
+    """The camera's photo as float32 H×W×3 in [0, 1] at camera.width×height, resized (Lanczos) and
+    undistorted as needed. Grey images are repeated to RGB; an alpha channel is dropped."""
     from PIL import Image, UnidentifiedImageError
 
     path = Path(camera.image_path)
