@@ -176,7 +176,7 @@ class ProtocolResult:
             "protocol": self.protocol,
             "frames": len(self.frames),
             "pairs": len(self.pairs),
-            "miou": self.miou,
+            "miou": self.miou if self.pairs else None,
             "localization_accuracy": self.localization_accuracy,
             "pixel_accuracy": self.pixel_accuracy,
             "missing": self.n_missing,
