@@ -73,6 +73,12 @@ def test_average_pool_29_does_not_count_padding():
     assert out[0, 0] == pytest.approx(1 - 1 / (15 * 15), abs=1e-6)
 
 
+def test_average_pool_29_matches_torch():
+    rel = np.random.default_rng(2).random((50, 71)).astype(np.float32)
+    expected = torch.nn.AvgPool2d(29, stride=1, padding=14, count_include_pad=False)(torch.from_numpy(rel)[None, None])[0, 0]
+    np.testing.assert_allclose(average_pool_29(rel), expected.numpy(), rtol=3e-6, atol=0)  # torch sums 841 floats in float32
+
+
 def test_iou():
     a = np.zeros((4, 4), bool)
     b = np.zeros((4, 4), bool)

@@ -23,32 +23,35 @@ def box_filter_30(relevancy: np.ndarray) -> np.ndarray:
 
 
 def average_pool_29(relevancy: np.ndarray) -> np.ndarray:
-    """LangSplatV2's 29×29 average pool (stride 1, padding 14, padding not counted) of an H×W float32 map."""
-    import torch
-    import torch.nn.functional as F
+    """LangSplatV2's 29×29 average pool (stride 1, padding 14, padding not counted) of an H×W float32 map.
 
-    x = torch.from_numpy(np.ascontiguousarray(relevancy, np.float32))[None, None]
-    return F.avg_pool2d(x, kernel_size=29, stride=1, padding=14, count_include_pad=False)[0, 0].numpy()
+    Computed from a float64 integral image (O(1) per pixel; torch's CPU pool takes seconds per megapixel), so
+    it is the exact window mean rounded to float32; torch's float32 summation differs by ~1e-6 relative."""
+    sums, sizes = _window_sums(np.asarray(relevancy, np.float64), 14, exclude_last=False)
+    return (sums / sizes).astype(np.float32)
 
 
-def _window_votes(mask: np.ndarray, radius: int, exclude_last: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(ones in the window, window size) per pixel for a (2r+1)² window clipped to the image.
+def _window_sums(values: np.ndarray, radius: int, exclude_last: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(sum over the window, window size) per pixel for a (2r+1)² window clipped to the image.
 
-    `exclude_last` clips the window end at h−1 / w−1 instead of h / w, LangSplat's off-by-one."""
-    h, w = mask.shape
-    integral = np.zeros((h + 1, w + 1), np.int64)
-    np.cumsum(np.cumsum(mask.astype(np.int64), axis=0), axis=1, out=integral[1:, 1:])
+    `exclude_last` clips the window end at h−1 / w−1 instead of h / w, LangSplat's off-by-one. Integer input
+    gives exact int64 sums."""
+    h, w = values.shape
+    dtype = np.float64 if np.issubdtype(values.dtype, np.floating) else np.int64
     limit_h, limit_w = (h - 1, w - 1) if exclude_last else (h, w)
     r0 = np.maximum(np.arange(h) - radius, 0)
     r1 = np.minimum(np.arange(h) + radius + 1, limit_h)
     c0 = np.maximum(np.arange(w) - radius, 0)
     c1 = np.minimum(np.arange(w) + radius + 1, limit_w)
-    ones = (
-        integral[r1[:, None], c1[None, :]] - integral[r0[:, None], c1[None, :]]
-        - integral[r1[:, None], c0[None, :]] + integral[r0[:, None], c0[None, :]]
-    )
+    # separable: prefix sums down the columns give the row-window sums, then along the rows
+    down = np.zeros((h + 1, w), dtype)
+    np.cumsum(values, axis=0, dtype=dtype, out=down[1:])
+    row_window = down[r1] - down[r0]
+    across = np.zeros((h, w + 1), dtype)
+    np.cumsum(row_window, axis=1, out=across[:, 1:])
+    sums = across[:, c1] - across[:, c0]
     sizes = (r1 - r0)[:, None] * (c1 - c0)[None, :]
-    return ones, sizes
+    return sums, sizes
 
 
 def majority_smooth(mask: np.ndarray) -> np.ndarray:
@@ -56,7 +59,7 @@ def majority_smooth(mask: np.ndarray) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.ndim != 2 or min(mask.shape) < 2:
         raise ValueError(f"majority_smooth needs an H×W mask with H, W ≥ 2 (LangSplat's window is empty otherwise), got {mask.shape}")
-    ones, sizes = _window_votes(mask != 0, 3, exclude_last=True)
+    ones, sizes = _window_sums(mask != 0, 3, exclude_last=True)
     return 2 * ones > sizes
 
 
@@ -65,7 +68,7 @@ def average_pool_majority(mask: np.ndarray) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"average_pool_majority needs an H×W mask, got {mask.shape}")
-    ones, sizes = _window_votes(mask != 0, 3, exclude_last=False)
+    ones, sizes = _window_sums(mask != 0, 3, exclude_last=False)
     return 2 * ones > sizes
 
 

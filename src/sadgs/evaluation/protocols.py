@@ -212,14 +212,19 @@ def as_levels(array: np.ndarray, frame: FrameLabels, category: str, single_level
     return array.astype(np.float32, copy=False)
 
 
-def segmentation_masks(protocol: Protocol, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per level: the blended map v = ½(filter(rel) + rel) and the smoothed binary mask (LangSplat §1.6)."""
+def prefiltered(protocol: Protocol, levels: np.ndarray) -> np.ndarray:
+    """Each level through the protocol's mean filter (30×30 filter2D or 29×29 average pool)."""
     prefilter = box_filter_30 if protocol.prefilter == "box30" else average_pool_29
+    return np.stack([prefilter(rel) for rel in levels])
+
+
+def segmentation_masks(protocol: Protocol, levels: np.ndarray, filtered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per level: the blended map v = ½(filter(rel) + rel) and the smoothed binary mask (LangSplat §1.6)."""
     smooth = majority_smooth if protocol.majority == "smooth" else average_pool_majority
     blended = np.empty_like(levels)
     masks = np.empty(levels.shape, bool)
     for i, rel in enumerate(levels):
-        v = np.float32(0.5) * (prefilter(rel) + rel)
+        v = np.float32(0.5) * (filtered[i] + rel)
         o = v - v.min()
         o = o / (o.max() + 1e-9)
         o = np.clip(o * 2.0 - 1.0, 0, 1)
@@ -240,10 +245,8 @@ def choose_level(protocol: Protocol, blended: np.ndarray, masks: np.ndarray) -> 
     return int(np.argmax(scores))
 
 
-def localize(protocol: Protocol, levels: np.ndarray, bboxes: np.ndarray) -> tuple[bool, int]:
+def localize(filtered: np.ndarray, bboxes: np.ndarray) -> tuple[bool, int]:
     """Hit if any pixel at the maximum of the filtered map (best level) lies in any box, borders included."""
-    prefilter = box_filter_30 if protocol.prefilter == "box30" else average_pool_29
-    filtered = np.stack([prefilter(rel) for rel in levels])
     level = int(np.argmax(filtered.reshape(len(filtered), -1).max(axis=1)))
     ys, xs = np.nonzero(filtered[level] == filtered[level].max())
     boxes = np.asarray(bboxes, np.float64).reshape(-1, 4)
@@ -256,9 +259,10 @@ def localize(protocol: Protocol, levels: np.ndarray, bboxes: np.ndarray) -> tupl
 
 
 def score_open_query(protocol: Protocol, levels: np.ndarray, label: CategoryLabel, category: str) -> QueryScore:
-    blended, masks = segmentation_masks(protocol, levels)
+    filtered = prefiltered(protocol, levels)
+    blended, masks = segmentation_masks(protocol, levels, filtered)
     level = choose_level(protocol, blended, masks)
-    hit, loc_level = localize(protocol, levels, label.bboxes) if protocol.localization else (None, None)
+    hit, loc_level = localize(filtered, label.bboxes) if protocol.localization else (None, None)
     return QueryScore(category, iou(label.mask, masks[level]), hit, level, loc_level, False)
 
 
