@@ -27,7 +27,7 @@ def test_lerf_labels_round_trip_and_merge(tmp_path):
         label_object("plate", square(10.7, 1.2, 14.9, 4.9), [10, 1, 14, 4]),
         label_object("cup", square(20, 10, 25, 15), [25, 15, 20, 10]),
     ])
-    write_lerf_label(tmp_path / "frame_00002.json", "frame_00002.jpg", 20, 30, [label_object("cup", square(0, 0, 29, 19), [0, 0, 29, 19])])
+    write_lerf_label(tmp_path / "frame_00002.json", "frame_00002.png", 20, 30, [label_object("cup", square(0, 0, 29, 19), [0, 0, 29, 19])])
     (tmp_path / "frame_00002.jpg").write_bytes(b"not read")
     frames = read_lerf_labels(tmp_path)
     assert [f.name for f in frames] == ["frame_00002", "frame_00006"]

@@ -74,9 +74,9 @@ def polygon_mask(height: int, width: int, polygon: np.ndarray) -> np.ndarray:
 
 
 def _frame_index(path: Path, image_name: object) -> int:
-    """LangSplat's rule: `int(name.split('_')[-1].split('.jpg')[0]) - 1` on `info.name`."""
+    """LangSplat's rule, `int(name.split('_')[-1].split('.jpg')[0]) - 1` on `info.name`, for any extension."""
     try:
-        return int(str(image_name).split("_")[-1].split(".jpg")[0]) - 1
+        return int(Path(str(image_name)).stem.split("_")[-1]) - 1
     except ValueError:
         raise input_error(path, f"info.name {image_name!r} is not like 'frame_00006.jpg'", "fix the label's info.name") from None
 
