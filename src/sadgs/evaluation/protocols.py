@@ -292,7 +292,13 @@ def score_closed_frame(frame: FrameLabels, maps: dict[str, Optional[np.ndarray]]
 
 
 def score_frames(protocol: Protocol | str, frames: Iterable[FrameLabels], maps_for: MapsFor, progress: bool = True) -> ProtocolResult:
-    """Score every labelled (frame, query) pair with `maps_for(frame, category)`; None maps score 0."""
+    """Score every labelled (frame, query) pair with `maps_for(frame, category)`; None maps score 0.
+
+    The API `sadgs eval RUN` uses: `frames = read_protocol_labels(protocol, label_dir, render_size)`, then
+    `maps_for` renders camera `frame.index` (cameras sorted by name) at `frame.height × frame.width` and
+    returns the query's relevancy map (H×W float32). For `3d-ovs` it is called once per class, and the
+    argmax over the returned maps is the prediction (3D-OVS argmaxes cos(feature, text)). Maps of the wrong
+    size, with NaNs, or with several levels for a single-level protocol raise a one-line `SadgsError`."""
     from tqdm import tqdm
 
     protocol = get_protocol(protocol) if isinstance(protocol, str) else protocol
