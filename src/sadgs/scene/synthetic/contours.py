@@ -60,8 +60,22 @@ def outer_contour(component: np.ndarray) -> list[tuple[int, int]]:
             raise RuntimeError("contour tracing did not close")
 
 
+def drop_collinear(contour: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Remove vertices where the pixel step does not change direction. The removed vertices lie on the
+    remaining segments, so the polygon, and any fill of it, is unchanged; the label files get much shorter."""
+    n = len(contour)
+    if n < 3:
+        return contour
+    keep = []
+    for i in range(n):
+        (x0, y0), (x1, y1), (x2, y2) = contour[i - 1], contour[i], contour[(i + 1) % n]
+        if (x1 - x0, y1 - y0) != (x2 - x1, y2 - y1):
+            keep.append(contour[i])
+    return keep or contour[:1]
+
+
 def mask_polygon_and_bbox(mask: np.ndarray) -> tuple[list[tuple[int, int]], tuple[int, int, int, int]]:
     """LERF polygon (outer contour of the largest component) and bbox x1, y1, x2, y2 (inclusive) of a mask."""
     rows, cols = np.nonzero(mask)
     bbox = (int(cols.min()), int(rows.min()), int(cols.max()), int(rows.max()))
-    return outer_contour(largest_component(mask)), bbox
+    return drop_collinear(outer_contour(largest_component(mask))), bbox

@@ -10,7 +10,7 @@ orbit: {views: 60, radius: 0.9, look_at: [0.0, 0.0, 0.04], elevation_deg: [32.0,
 light: {direction: [0.4, -0.3, 1.0], ambient: 0.35, diffuse: 0.75, sky_top: [0.62, 0.74, 0.9], sky_bottom: [0.88, 0.9, 0.93]}
 table:
   size: [3.0, 3.0, 0.05]
-  texture: {kind: wood, color: [0.6, 0.4, 0.22], color2: [0.42, 0.25, 0.12], period: 0.05, amount: 0.2}
+  texture: {kind: wood, color: [0.6, 0.4, 0.22], color2: [0.42, 0.25, 0.12], period: 0.08, amount: 0.15}
 sparse: {points: 4000, min_track: 2}
 labels: {min_area_px: 16}
 

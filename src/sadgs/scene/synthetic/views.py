@@ -47,7 +47,7 @@ def orbit_cameras(spec: SceneSpec, images_dir: Path) -> list[Camera]:
         elevation = np.radians(0.5 * (lo + hi) + 0.5 * (hi - lo) * np.sin(2.0 * np.pi * orbit.elevation_cycles * s))
         offset = orbit.radius * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
         name = frame_name(i)
-        cameras.append(Camera(name, K.copy(), look_at(target + offset, target), img.width, img.height, images_dir / name))
+        cameras.append(Camera(name=name, K=K.copy(), world_to_camera=look_at(target + offset, target), width=img.width, height=img.height, image_path=images_dir / name))
     return cameras
 
 
