@@ -166,7 +166,7 @@ def test_descriptions_views_pools_and_outlier_rate(scene):
     assert n_out == round(spec.descriptions.outlier_rate * len(truth))
     for e in truth:
         if e["kind"] == "pool":
-            pool = spec.objects[e["object_id"] - 1].phrases if e["object_id"] else spec.descriptions.background_words
+            pool = spec.objects[e["object_id"] - 1].phrases
             assert e["text"] in pool
         elif e["kind"] == "background":
             assert e["text"] in spec.descriptions.background_words

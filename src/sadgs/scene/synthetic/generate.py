@@ -189,7 +189,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
     tracker = simulate_tracker(spec, gt_ids, seed)
     for stem, mask in zip(stems, tracker.masks):
         write_track_mask(tmp / "object_mask" / f"{stem}.png", mask, bits=8)
-    descriptions, entries = describe_tracks(spec, tracker.tracks, tracker.masks, gt_ids, view_names, seed)
+    descriptions, entries = describe_tracks(spec, tracker, gt_ids, view_names, seed)
     write_descriptions(tmp / "descriptions.json", descriptions)
 
     objects_json = [

@@ -37,6 +37,9 @@ class Track:
 class TrackerOutput:
     masks: list[np.ndarray]
     """Per frame, H×W uint8 track ids (0 = background)."""
+    track_of: np.ndarray
+    """frames × objects: the track id each object carries in each frame (after re-entry and switches,
+    before leakage, misses and fragments)."""
     tracks: list[Track]
     frames: list[dict] = field(default_factory=list)
     """Per-frame noise record (see `noise_report`)."""
@@ -105,8 +108,8 @@ def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> Tr
     """Turn exact per-frame object ids (0 = background, 1..K) into noisy 8-bit tracker masks."""
     cfg = spec.tracker
     n_frames, n_objects = len(gt_ids), len(spec.objects)
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 0x7AC4]).spawn(6)]
-    rng_ids, rng_switch, rng_leak, rng_miss, rng_spur, _ = streams
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 0x7AC4]).spawn(5)]
+    rng_ids, rng_switch, rng_leak, rng_miss, rng_spur = streams
 
     area = np.stack([np.bincount(ids.ravel(), minlength=n_objects + 1)[1:] for ids in gt_ids])
     visible = area >= max(1, cfg.min_instance_px)
@@ -203,4 +206,4 @@ def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> Tr
         "instances": len(instances),
         "dropped": [[f, t] for f, t in dropped],
     }
-    return TrackerOutput(masks, tracks, frames, events)
+    return TrackerOutput(masks, track_of, tracks, frames, events)
