@@ -124,6 +124,8 @@ def test_a_crash_leaves_no_scene_behind(tmp_path, monkeypatch):
         (lambda d: d["tracker"]["id_switch"].update(pairs=[["red_mug", "teapot"]]), "no object named 'teapot'"),
         (lambda d: d["image"].update(width="wide"), "image.width: expected an integer"),
         (lambda d: d.update(objects=d["objects"][:3]), "expected 8 to 254 objects"),
+        (lambda d: d["objects"][0]["parts"][0].update(height=-0.1), "objects[0].parts[0].height: must be positive"),
+        (lambda d: d["objects"][1]["parts"][0].update(thickness=0.5), "objects[1].parts[0].thickness"),
     ],
 )
 def test_spec_errors_name_the_key(tmp_path, mutate, message):

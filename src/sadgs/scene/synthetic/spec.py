@@ -295,8 +295,18 @@ def _validate(spec: SceneSpec) -> None:
             if part.shape not in SHAPES:
                 raise ValueError(f"{where}.shape: unknown {part.shape!r} (use one of {', '.join(SHAPES)})")
             for key in SHAPES[part.shape]:
-                if getattr(part, key) is None:
+                value = getattr(part, key)
+                if value is None:
                     raise ValueError(f"{where}.{key}: required for a {part.shape}")
+                smallest = min(value) if isinstance(value, tuple) else value
+                if smallest < 0 or (smallest == 0 and key not in ("r_bottom", "r_top")):
+                    raise ValueError(f"{where}.{key}: must be positive")
+            if part.shape == "cone" and part.r_bottom == part.r_top == 0:
+                raise ValueError(f"{where}: a cone needs r_bottom > 0 or r_top > 0")
+            if part.shape == "bowl" and part.thickness >= part.radius:
+                raise ValueError(f"{where}.thickness: must be smaller than the radius")
+            if part.shape == "torus" and part.minor >= part.major:
+                raise ValueError(f"{where}.minor: must be smaller than major")
             _validate_texture(part.texture, f"{where}.texture")
     _validate_texture(spec.table.texture, "table.texture")
     img = spec.image
@@ -341,6 +351,8 @@ def _validate_texture(tex: TextureSpec, where: str) -> None:
         raise ValueError(f"{where}.kind: unknown {tex.kind!r} (use one of {', '.join(TEXTURES)})")
     if tex.kind == "cube" and len(tex.colors) != 6:
         raise ValueError(f"{where}.colors: a cube texture needs 6 face colours")
+    if tex.axis not in (0, 1, 2):
+        raise ValueError(f"{where}.axis: must be 0, 1 or 2")
     if tex.period <= 0:
         raise ValueError(f"{where}.period: must be > 0")
 
