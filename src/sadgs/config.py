@@ -158,6 +158,13 @@ class QueryConfig:
     foreground_threshold: float = 0.5
     """f_fg: a pixel or Gaussian belongs to the query when its relevancy exceeds this."""
     canonical_phrases: Tuple[str, ...] = ("object", "things", "stuff", "texture")
+    min_opacity: float = 0.05
+    """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
+    any render, so their features get almost no gradient and carry no evidence."""
+    device: str = "auto"
+    """Where rendering and decoding run: `auto` = CUDA when available, else CPU."""
+    backend: Backend = "auto"
+    """Rasterizer backend for rendering the feature maps."""
 
 
 @dataclass

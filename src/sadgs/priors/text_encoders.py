@@ -13,6 +13,7 @@ and mtime), one vector per text keyed by the sha1 of the text, so re-running a s
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pickle
@@ -277,14 +278,20 @@ def parse_encoder_name(name: str) -> tuple[str, str, str]:
     raise SadgsError(f"text encoder {name!r} not understood ({NAME_HELP})")
 
 
+@functools.lru_cache(maxsize=4)
+def _load_backend(backend: str, target: str, pretrained: str, device: str, batch_size: int) -> TextEncoder:
+    """Loaded models are kept for the process: a query after training, or many queries, load once."""
+    if backend == "minilm":
+        return MiniLMEncoder(device=device, batch_size=batch_size)
+    if backend == "openclip":
+        return OpenCLIPEncoder(target, pretrained, device=device, batch_size=batch_size)
+    return HFCLIPEncoder(target, device=device, batch_size=batch_size)
+
+
 def get_text_encoder(cfg: TextEncoderConfig, cache_dir: Path | None = None) -> TextEncoder:
     """Build the configured encoder; with `cache_dir`, wrap it in the per-(encoder, text) disk cache."""
     backend, target, pretrained = parse_encoder_name(cfg.name)
-    encoder: TextEncoder
-    if backend == "minilm":
-        encoder = MiniLMEncoder(device=cfg.device, batch_size=cfg.batch_size)
-    elif backend == "openclip":
-        encoder = OpenCLIPEncoder(target, pretrained, device=cfg.device, batch_size=cfg.batch_size)
-    else:
-        encoder = HFCLIPEncoder(target, device=cfg.device, batch_size=cfg.batch_size)
+    if backend == "hf-clip":
+        target = str(Path(target).expanduser().resolve())
+    encoder = _load_backend(backend, target, pretrained, cfg.device, cfg.batch_size)
     return CachedTextEncoder(encoder, Path(cache_dir)) if cache_dir is not None else encoder
