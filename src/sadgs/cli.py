@@ -16,6 +16,8 @@ from typing import Any, Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
+    "query": ("sadgs.query.commands:QueryCommand", "query a trained semantic field with a text: relevancy maps, masks, localization"),
+    "export": ("sadgs.query.commands:ExportCommand", "write the Gaussians a text query selects as a standard 3DGS PLY"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""

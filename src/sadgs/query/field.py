@@ -1,0 +1,129 @@
+"""A trained semantic field opened for querying: Gaussians with features, φ, its text encoder, the cameras.
+
+`SemanticField.open(run_dir, ...)` checks the run (one-line errors for a missing semantic stage, features
+that do not match φ, a head trained against another encoder's dimension) and gives relevancy maps per view
+and relevancy per Gaussian through the folded fast path.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from sadgs.config import DataConfig, QueryConfig, TextEncoderConfig
+from sadgs.errors import SadgsError, input_error
+from sadgs.gaussians.model import Gaussians
+from sadgs.priors.text_encoders import TextEncoder, get_text_encoder
+from sadgs.query.relevancy import FoldedQuery
+from sadgs.runs import RunFolder
+from sadgs.scene.types import Camera
+from sadgs.semantic.head import ProjectionHead
+
+
+def text_cache_dir(run_root: Path) -> Path:
+    """Where a run keeps its text embeddings (per encoder and text)."""
+    return Path(run_root) / "cache" / "text"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@dataclass
+class SemanticField:
+    run: RunFolder
+    gaussians: Gaussians
+    head: ProjectionHead
+    encoder_name: str
+    text_cfg: TextEncoderConfig
+    cameras: list[Camera]
+    cfg: QueryConfig
+    device: torch.device
+
+    @functools.cached_property
+    def encoder(self) -> TextEncoder:
+        """Loaded on first use, so that bad views or queries fail before a model loads."""
+        text_device = self.text_cfg.device if self.text_cfg.device != "auto" else str(self.device)
+        encoder = get_text_encoder(
+            TextEncoderConfig(name=self.encoder_name, device=text_device, batch_size=self.text_cfg.batch_size),
+            text_cache_dir(self.run.root),
+        )
+        if encoder.dim != self.head.out_dim:
+            raise input_error(
+                self.run.root / "semantic" / "head.json", f"φ projects to {self.head.out_dim}-d but {encoder.name} gives {encoder.dim}-d"
+            )
+        return encoder
+
+    @classmethod
+    def open(cls, run_dir: Path, cfg: QueryConfig, text_cfg: TextEncoderConfig) -> "SemanticField":
+        from sadgs.gaussians.ply import load_ply
+        from sadgs.scene import load_scene
+        from sadgs.semantic.head import load_head
+
+        run = RunFolder(run_dir)
+        if not run.root.is_dir():
+            raise input_error(run.root, "run folder not found")
+        if not run.is_complete("semantic"):
+            raise SadgsError(f"{run.root}: no complete semantic stage (run `sadgs semantic {run.root}` first)")
+        semantic = run.root / "semantic"
+        gaussians = load_ply(semantic / "point_cloud.ply")
+        head, encoder_name = load_head(semantic)
+        if gaussians.features is None or gaussians.features.shape[1] != head.feature_dim:
+            got = 0 if gaussians.features is None else gaussians.features.shape[1]
+            raise input_error(
+                semantic / "point_cloud.ply", f"has {got} f_sem_* features but φ expects {head.feature_dim}", "rerun `sadgs semantic`"
+            )
+        device = resolve_device(cfg.device)
+        data_cfg = run.load_config().data if run.config_path.exists() else DataConfig()
+        scene = load_scene(run.data_path(), data_cfg)
+        return cls(run, gaussians.to(device), head.to(device).eval(), encoder_name, text_cfg, scene.cameras, cfg, device)
+
+    def select_views(self, names: Sequence[str]) -> list[Camera]:
+        """Cameras by image name or stem; default: the test views, or all views when there are none."""
+        if not names:
+            test = [c for c in self.cameras if c.split == "test"]
+            return test or list(self.cameras)
+        by_name = {c.name: c for c in self.cameras} | {Path(c.name).stem: c for c in self.cameras}
+        unknown = [n for n in names if n not in by_name]
+        if unknown:
+            some = ", ".join(c.name for c in self.cameras[:5]) + (", ..." if len(self.cameras) > 5 else "")
+            raise SadgsError(f"unknown view {unknown[0]!r} in {self.run.data_path()} (views are image names: {some})")
+        return [by_name[n] for n in names]
+
+    def folded(self, queries: Sequence[str]) -> FoldedQuery:
+        """The fast-path decoder for these query texts against the configured canonical phrases."""
+        texts = [q.strip() for q in queries]
+        if not texts or not all(texts):
+            raise SadgsError("empty query: give a text such as \"red apple\"")
+        embeddings = self.encoder.encode(texts + list(self.cfg.canonical_phrases))
+        return FoldedQuery(self.head, embeddings[: len(texts)], embeddings[len(texts) :], self.cfg.temperature)
+
+    @torch.no_grad()
+    def render_features(self, camera: Camera) -> torch.Tensor:
+        """(H, W, d) rendered semantic features of one view (zero where nothing was rendered)."""
+        from sadgs.render import render_gaussians
+
+        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.cfg.backend).colors[0]
+
+    def relevancy_maps(self, camera: Camera, folded: FoldedQuery) -> torch.Tensor:
+        """(Q, H, W) relevancy of each folded query in one view."""
+        rel = folded(self.render_features(camera))
+        return rel if not folded.single else rel[None]
+
+    def gaussian_relevancy(self, folded: FoldedQuery) -> torch.Tensor:
+        """(Q, N) relevancy of φ(f_i) per Gaussian; Gaussians below `min_opacity` get 0."""
+        features = self.gaussians.features
+        rel = folded(features)
+        rel = rel if not folded.single else rel[None]
+        opaque = self.gaussians.opacities >= self.cfg.min_opacity
+        return rel * opaque[None].to(rel.dtype)
+
+    def means(self) -> np.ndarray:
+        return self.gaussians.means.detach().cpu().numpy()

@@ -1,0 +1,163 @@
+"""`sadgs query` and `sadgs export` on a tiny hand-built run: two clusters whose φ outputs are known texts."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from sadgs.cli import main
+from sadgs.config import preset
+from sadgs.gaussians.model import Gaussians
+from sadgs.gaussians.ply import load_ply, save_ply
+from sadgs.query.commands import query_slug
+from sadgs.runs import RunFolder
+from sadgs.semantic.head import ProjectionHead, save_head
+
+W, H, FOCAL = 32, 24, 30.0
+LEFT, RIGHT = np.array([-0.5, 0.0, 3.0]), np.array([0.5, 0.0, 3.0])
+
+
+def _scene(root: Path) -> Path:
+    """COLMAP text model: three pinhole cameras at the origin (small x shifts) looking down +z."""
+    sparse = root / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    (sparse / "cameras.txt").write_text(f"1 PINHOLE {W} {H} {FOCAL} {FOCAL} {W / 2} {H / 2}\n")
+    rows = [f"{i + 1} 1 0 0 0 {-0.02 * i} 0 0 1 {i:03d}.png\n" for i in range(3)]
+    (sparse / "images.txt").write_text("".join(row + "\n" for row in rows))
+    (sparse / "points3D.txt").write_text("")
+    (root / "images").mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 256, (H, W, 3), dtype=np.uint8)).save(root / "images" / f"{i:03d}.png")
+    return root
+
+
+def _gaussians() -> tuple[Gaussians, int]:
+    """20 opaque Gaussians with feature e0 at LEFT, 20 with e1 at RIGHT, 5 transparent e0 ones out of view."""
+    rng = np.random.default_rng(1)
+    means = np.concatenate([LEFT + rng.normal(scale=0.03, size=(20, 3)), RIGHT + rng.normal(scale=0.03, size=(20, 3)),
+                            np.array([4.0, 0.0, 3.0]) + rng.normal(scale=0.03, size=(5, 3))])
+    n = len(means)
+    features = np.zeros((n, 16), np.float32)
+    features[:20, 0] = features[40:, 0] = 1.0
+    features[20:40, 1] = 1.0
+    logit_opacity = np.full(n, 3.0, np.float32)
+    logit_opacity[40:] = -6.0
+    g = Gaussians(
+        means=torch.tensor(means, dtype=torch.float32), quats=torch.tensor([[1.0, 0, 0, 0]] * n),
+        log_scales=torch.full((n, 3), math.log(0.08)), logit_opacities=torch.from_numpy(logit_opacity),
+        sh0=torch.zeros(n, 1, 3), shN=torch.zeros(n, 0, 3), features=torch.from_numpy(features),
+    )
+    return g, 20
+
+
+def _head(apple: np.ndarray, chair: np.ndarray) -> ProjectionHead:
+    """φ(e0) = embedding of "red apple", φ(e1) = embedding of "wooden chair" (h keeps the first 16 inputs)."""
+    head = ProjectionHead(16, 128, apple.shape[0])
+    with torch.no_grad():
+        head.fc1.weight.zero_()
+        head.fc1.weight[:16, :16] = torch.eye(16)
+        head.fc1.bias.zero_()
+        head.fc2.weight.zero_()
+        head.fc2.weight[:, 0] = torch.from_numpy(apple)
+        head.fc2.weight[:, 1] = torch.from_numpy(chair)
+        head.fc2.bias.zero_()
+    return head
+
+
+@pytest.fixture
+def run_dir(tmp_path: Path, minilm_encoder) -> Path:
+    scene = _scene(tmp_path / "scene")
+    run = RunFolder(tmp_path / "run")
+    run.save_config(preset("demo"))
+    run.set_data(scene)
+    apple, chair = minilm_encoder.encode(["red apple", "wooden chair"])
+    g, _ = _gaussians()
+    with run.stage("semantic") as rec:
+        semantic = run.stage_dir("semantic")
+        save_ply(semantic / "point_cloud.ply", g)
+        save_head(_head(apple, chair), semantic, encoder="minilm")
+        for name in ("point_cloud.ply", "head.json", "head.safetensors"):
+            rec.output(semantic / name)
+    return run.root
+
+
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return int(exit_info.value.code), out, err
+
+
+def _pixel(point: np.ndarray, shift: float = 0.0) -> tuple[int, int]:
+    """(row, col) where a world point lands in camera `shift` (OpenCV pinhole, pixel centres at +0.5)."""
+    x, y, z = point + np.array([shift, 0, 0])
+    return int(FOCAL * y / z + H / 2), int(FOCAL * x / z + W / 2)
+
+
+def test_query_writes_maps_and_localizes(run_dir: Path, capsys) -> None:
+    code, out, err = _cli(capsys, "query", run_dir, "red apple", "--query.device", "cpu")
+    assert code == 0, err
+    folder = run_dir / "query" / query_slug("red apple")
+    assert folder.name == "red_apple"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "000_mask.png", "000_overlay.png", "000_relevancy.npy", "000_relevancy.png", "query.json"]  # the test view
+    rel = np.load(folder / "000_relevancy.npy")
+    assert rel.shape == (H, W) and rel.dtype == np.float32
+    left, right = _pixel(LEFT), _pixel(RIGHT)
+    assert rel[left] > 0.9 and rel[left] > rel[right] + 0.3
+    mask = np.asarray(Image.open(folder / "000_mask.png"))
+    assert mask[left] == 255 and mask[right] == 0
+    summary = json.loads((folder / "query.json").read_text())
+    x, y = summary["views"]["000.png"]["peak_pixel_xy"]
+    # normalised features make r flat over the whole footprint, so the peak is somewhere on the left blob
+    assert abs(x - left[1]) <= 5 and abs(y - left[0]) <= 5 and mask[y, x] == 255
+    # 3D: the most relevant Gaussian is in the left cluster, not among the transparent ones at x = 4
+    assert np.linalg.norm(np.array(summary["gaussian"]["position"]) - LEFT) < 0.2
+    assert summary["gaussian"]["selected"] == 20 and summary["encoder"] == "minilm"
+    assert "most relevant pixel" in out and "3D: most relevant Gaussian" in out
+    with Image.open(folder / "000_overlay.png") as img:
+        assert img.size == (W, H) and img.mode == "RGB"
+
+
+def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> None:
+    code, _, err = _cli(capsys, "query", run_dir, "wooden chair", "--views", "001.png", "002", "--query.device", "cpu")
+    assert code == 0, err
+    folder = run_dir / "query" / "wooden_chair"
+    rel = np.load(folder / "002_relevancy.npy")
+    assert (folder / "001_relevancy.npy").exists() and not (folder / "000_relevancy.npy").exists()
+    assert rel[_pixel(RIGHT, -0.04)] > 0.9
+
+    out_ply = tmp_path / "apple.ply"
+    code, out, err = _cli(capsys, "export", run_dir, "--query", "red apple", "--out", out_ply, "--query.device", "cpu")
+    assert code == 0, err
+    exported = load_ply(out_ply)
+    assert len(exported) == 20 and exported.features is None
+    np.testing.assert_allclose(exported.means.mean(0).numpy(), LEFT, atol=0.05)
+    assert "wrote 20 of 45 Gaussians" in out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("query", "{run}", "  "), "empty query"),
+        (("export", "{run}", "--query", "", "--out", "{tmp}/x.ply"), "empty query"),
+        (("query", "{run}", "red apple", "--views", "nope.png"), "unknown view 'nope.png'"),
+        (("query", "{tmp}/missing", "red apple"), "run folder not found"),
+        (("query", "{tmp}", "red apple"), "no complete semantic stage"),
+        (("export", "{run}", "--query", "red apple", "--out", "{tmp}/x.txt"), "path ending in .ply"),
+        (("export", "{run}", "--query", "red apple", "--out", "{tmp}/x.ply", "--query.foreground-threshold", "1.0"),
+         "no Gaussian has relevancy above f_fg=1.0"),
+    ],
+)
+def test_bad_input(run_dir: Path, tmp_path: Path, capsys, args, message: str) -> None:
+    filled = [a.format(run=run_dir, tmp=tmp_path) for a in args] + ["--query.device", "cpu"]
+    code, _, err = _cli(capsys, *filled)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.ply").exists()
