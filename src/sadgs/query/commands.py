@@ -29,9 +29,9 @@ def query_slug(text: str) -> str:
 class QueryCommand:
     """Query a trained semantic field with a text: relevancy, mask and localization per view."""
 
-    run_dir: tyro.conf.Positional[Path]
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
-    text: tyro.conf.Positional[str]
+    text: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="TEXT")]
     """What to look for, e.g. "red apple"."""
     views: tuple[str, ...] = ()
     """Image names (or stems) to render; default: the test views, or all views when the scene has none."""
@@ -51,9 +51,9 @@ class QueryCommand:
 class ExportCommand:
     """Write the Gaussians selected by a text query (per-Gaussian relevancy > f_fg) as a standard 3DGS PLY."""
 
-    run_dir: tyro.conf.Positional[Path]
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
-    text: Annotated[str, tyro.conf.arg(name="query")]
+    text: Annotated[str, tyro.conf.arg(name="query", metavar="TEXT")]
     """What to export, e.g. "red apple"."""
     out: Path
     """Output PLY file."""
