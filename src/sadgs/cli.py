@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
     "query": ("sadgs.query.commands:QueryCommand", "query a trained semantic field with a text: relevancy maps, masks, localization"),
     "export": ("sadgs.query.commands:ExportCommand", "write the Gaussians a text query selects as a standard 3DGS PLY"),
+    "eval-maps": ("sadgs.evaluation.commands:EvalMapsCommand", "score saved relevancy maps with a published protocol (lerf-ovs, 3d-ovs, ...)"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""
