@@ -102,6 +102,10 @@ class SemanticField:
         texts = [q.strip() for q in queries]
         if not texts or not all(texts):
             raise SadgsError("empty query: give a text such as \"red apple\"")
+        if not self.cfg.canonical_phrases:
+            raise SadgsError("query.canonical_phrases is empty (the paper uses: object things stuff texture)")
+        if not self.cfg.temperature > 0:
+            raise SadgsError(f"query.temperature={self.cfg.temperature}: must be > 0 (the paper's default is 0.1)")
         embeddings = self.encoder.encode(texts + list(self.cfg.canonical_phrases))
         return FoldedQuery(self.head, embeddings[: len(texts)], embeddings[len(texts) :], self.cfg.temperature)
 
