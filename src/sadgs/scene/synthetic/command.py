@@ -20,6 +20,7 @@ class SynthCommand:
     overwrite: bool = False
     """Replace an existing generated scene in `out`."""
     progress: bool = True
+    """Show a progress bar while the views are ray-cast."""
 
     def run(self) -> int:
         from sadgs.scene.synthetic.generate import generate_scene
