@@ -118,7 +118,7 @@ def generate_scene(spec: SceneSpec, seed: int, out: Path | str, *, spec_path: Pa
     """Generate the scene described by `spec` with `seed` into `out`; returns the summary written to synth.json."""
     from tqdm import tqdm
 
-    out = Path(out)
+    out = Path(out).resolve()  # `--out .` still has a name and a parent for the hidden sibling folder
     _check_target(out, overwrite)
     started = time.perf_counter()
     tmp = out.parent / f".{out.name}.synth-tmp"

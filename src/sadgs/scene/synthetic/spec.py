@@ -7,6 +7,7 @@ dataclasses below; every unknown key, missing value or wrong type is a one-line 
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -280,6 +281,8 @@ def _build(cls: type, data: dict, where: str) -> Any:
 
 def _validate(spec: SceneSpec) -> None:
     """Checks that the types alone do not express; raises ValueError naming the key."""
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", spec.scene) or spec.scene.startswith("."):
+        raise ValueError(f"scene: {spec.scene!r} must be a plain folder name (letters, digits, _ . -)")
     if not 8 <= len(spec.objects) <= 254:
         raise ValueError(f"objects: expected 8 to 254 objects, got {len(spec.objects)}")
     names = [o.name for o in spec.objects]
