@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -111,3 +112,16 @@ def test_missing_checkpoints_name_the_file_and_where_to_get_it(tmp_path):
     assert "\n" not in message
     with pytest.raises(SadgsError, match="sam_vit_h_4b8939.pt"):
         build_sam_model(tmp_path / "sam_vit_h.pt", "cpu")
+
+
+def test_a_missing_package_names_the_extra(tmp_path, monkeypatch):
+    checkpoint = tmp_path / "sam_vit_h_4b8939.pt"
+    checkpoint.write_bytes(b"")
+    monkeypatch.setitem(sys.modules, "segment_anything", None)  # import fails as if not installed
+    with pytest.raises(SadgsError, match=r"segment-anything.*sadgs\[sam\]"):
+        build_sam_model(checkpoint, "cpu")
+    sam2_checkpoint = tmp_path / "sam2.1_hiera_large.pt"
+    sam2_checkpoint.write_bytes(b"")
+    monkeypatch.setitem(sys.modules, "sam2.build_sam", None)
+    with pytest.raises(SadgsError, match=r"`sam2` package.*sadgs\[sam\]"):
+        build_sam2_model(sam2_checkpoint, None, "cpu")
