@@ -172,9 +172,11 @@ class PriorsConfig:
     """2D priors from photos: masks, tracking, descriptions."""
 
     masks: str = "sam2"
-    """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`."""
+    """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`; a bare
+    `import-gg` / `import-deva` reads the scene's `object_mask/` / `Annotations/`."""
     describer: str = "file"
-    """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`."""
+    """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`; a bare `file` reads the scene's
+    `descriptions.json`."""
     sam2_image_size: Optional[int] = None
     """Run SAM2 at this input size instead of its config's 1024 (a multiple of 64): faster and coarser,
     for small GPUs or CPUs. None keeps the released model's resolution."""

@@ -84,6 +84,16 @@ def test_missing_checkpoint_is_one_line_before_any_work(small_scene, tmp_path, c
     assert not (tmp_path / "run" / "manifest.json").exists()
 
 
+def test_bare_specs_use_the_scene_folder(small_scene, tmp_path):
+    write_descriptions(small_scene / "descriptions.json", {3: [{"view": "001.png", "text": "bird"}], 8: [{"view": "001.png", "text": "table"}]})
+    run_dir = tmp_path / "run"
+    assert sadgs("priors", small_scene, "--out", run_dir, "--priors.masks", "import-gg", "--priors.describer", "file") == 0
+    recorded = RunFolder(run_dir).load_config().priors
+    assert recorded.masks == f"import-gg:{small_scene / 'object_mask'}"
+    assert recorded.describer == f"file:{small_scene / 'descriptions.json'}"
+    assert sorted(read_descriptions(run_dir / "priors" / "descriptions.json")) == [3, 8]
+
+
 def test_descriptions_for_unknown_tracks_are_rejected(small_scene, tmp_path, capsys):
     hand = tmp_path / "hand.json"
     write_descriptions(hand, {42: [{"view": "000.png", "text": "cat"}]})

@@ -28,16 +28,17 @@ class PriorsCommand:
         import dataclasses
 
         from sadgs.config import preset
-        from sadgs.priors.stage import check_specs, run_priors
+        from sadgs.priors.stage import check_specs, resolve_specs, run_priors
         from sadgs.runs import RunFolder
 
-        check_specs(self.priors)
+        priors = resolve_specs(self.priors, self.scene)
+        check_specs(priors)
         run = RunFolder(self.out)
         existing = run.config_path.exists()
         cfg = run.load_config() if existing else preset(self.preset)
         # the masks must be at the resolution the geometry trained at: an existing run keeps its data section
         data = cfg.data if existing else self.data
-        cfg = dataclasses.replace(cfg, data=data, priors=self.priors, text_encoder=self.text_encoder, anchors=self.anchors)
+        cfg = dataclasses.replace(cfg, data=data, priors=priors, text_encoder=self.text_encoder, anchors=self.anchors)
         run.save_config(cfg)
         if not run.manifest().get("data"):
             run.set_data(self.scene)

@@ -10,6 +10,7 @@ Outputs (registered with the run's manifest, so an interrupted stage is not mark
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -33,6 +34,21 @@ from sadgs.priors.formats import write_descriptions, write_track_mask
 from sadgs.priors.masks import MaskSpec, check_sam2_checkpoint, check_sam_checkpoint, parse_mask_spec
 from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_maps, import_tracks, track
 from sadgs.runs import RunFolder
+
+
+SCENE_DEFAULTS = {"import-gg": "object_mask", "import-deva": "Annotations", "file": "descriptions.json"}
+"""A bare `import-gg`, `import-deva` or `file` spec means the scene's own tracks or descriptions file
+(Gaussian Grouping's and `sadgs synth`'s layout)."""
+
+
+def resolve_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
+    """Fill bare specs in with the scene's paths, so the run's config.json records what was used."""
+    changes = {}
+    for name in ("masks", "describer"):
+        value = getattr(cfg, name)
+        if value in SCENE_DEFAULTS:
+            changes[name] = f"{value}:{Path(scene) / SCENE_DEFAULTS[value]}"
+    return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
 def check_specs(cfg: PriorsConfig) -> MaskSpec:
@@ -125,7 +141,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
     """Build the priors of one scene into `run`; returns the stage metrics."""
     from sadgs.scene import load_image, load_scene
 
-    pcfg = cfg.priors
+    pcfg = resolve_specs(cfg.priors, scene_path)
     spec = check_specs(pcfg)
     describer_spec = parse_describer_spec(pcfg.describer)
     scene = load_scene(Path(scene_path), cfg.data)
