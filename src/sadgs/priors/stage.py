@@ -83,11 +83,17 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
         )
         return maps, mapping, order, stats
 
-    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator
+    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator, segments
     from sadgs.priors.tracking import Sam2Propagator
     from sadgs.scene import load_image
 
     frames = [(np.clip(load_image(cameras[i]), 0, 1) * 255).round().astype(np.uint8) for i in tqdm(order, desc="priors: load images")]
+    sizes = {f.shape[:2] for f in frames}
+    if len(sizes) > 1:
+        raise SadgsError(
+            f"{spec.path}: tracking needs one image size, the scene has {len(sizes)} ({sorted(sizes)[:3]}); "
+            "track elsewhere and import the masks (import-deva:/import-gg:)"
+        )
     detect_every = cfg.detect_every
     if spec.kind == "sam2":
         generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device, image_size=cfg.sam2_image_size), cfg)
@@ -109,7 +115,7 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
     try:
         per_frame = track(
             len(frames),
-            lambda t: list(_segments_list(detect(generator, frames[t], cfg))),
+            lambda t: list(segments(detect(generator, frames[t], cfg)).values()),
             propagate if propagate is not None else _carry_previous,
             book,
             detect_every,
@@ -126,10 +132,6 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
         back[camera_index] = ordered[position]
     stats["events"] = {kind: sum(1 for e in book.events if e[1] == kind) for kind in ("new", "merge", "reenter", "retire")}
     return back, {}, order, stats
-
-
-def _segments_list(id_map: np.ndarray) -> list[np.ndarray]:
-    return [id_map == i for i in np.unique(id_map) if i != 0]
 
 
 def _carry_previous(start: int, masks: dict, n: int) -> list[dict]:
