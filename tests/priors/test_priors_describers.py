@@ -224,3 +224,6 @@ def test_descriptions_from_file_translates_imported_ids(tmp_path):
     assert descriptions_from_file(path, [1, 2], {123456: 1, 300: 2}) == {1: [{"view": "a.jpg", "text": "bird"}]}
     with pytest.raises(SadgsError, match="do not contain"):
         descriptions_from_file(path, [1, 2], {})
+    write_descriptions(path, {1: [{"view": "a.jpg", "text": "bird"}], 9: [{"view": "z.jpg", "text": "lamp"}]})
+    with pytest.warns(UserWarning, match="do not appear in the training masks"):
+        assert sorted(descriptions_from_file(path, [1, 2], {1: 1, 2: 2})) == [1]

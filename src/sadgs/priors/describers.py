@@ -21,6 +21,7 @@ import socket
 import time
 import urllib.error
 import urllib.request
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -347,6 +348,9 @@ def descriptions_from_file(path: Path, track_ids: Sequence[int], id_map: dict[in
     if id_map and set(written) - known and set(written) <= set(id_map):
         written = {id_map[k]: v for k, v in written.items()}
     unknown = sorted(set(written) - known)
-    if unknown:
+    if unknown and len(unknown) == len(written):
         raise input_error(path, f"describes track ids {unknown[:5]} that the masks do not contain", "key the file by the mask ids")
-    return {k: v for k, v in written.items() if v}
+    if unknown:
+        # e.g. objects seen only in held-out views: nothing to train on, so they are left out
+        warnings.warn(f"{path}: {len(unknown)} described tracks do not appear in the training masks (ids {unknown[:10]}); skipped")
+    return {k: v for k, v in written.items() if v and k in known}
