@@ -52,10 +52,8 @@ def resolve_backend(backend: str, device: torch.device, dtype: torch.dtype) -> s
 
 
 def _native_available() -> bool:
-    try:
-        from . import cpu_backend
-    except ImportError:  # the native backend lands in the next commit
-        return False
+    from . import cpu_backend
+
     return cpu_backend.available()
 
 

@@ -1,0 +1,344 @@
+// Native CPU compositing of projected 3D Gaussians: tile binning, per-tile depth sort, front-to-back
+// blending and its hand-written backward, parallel over tiles with OpenMP.
+//
+// Semantics are gsplat 1.5.3's classic kernel: alpha = min(0.999, o * exp(-sigma)) at pixel centres (+0.5),
+// fragments with sigma < 0 or alpha < 1/255 skipped, a pixel stops at the first fragment whose
+// T * (1 - alpha) would be <= 1e-4 (that fragment is not blended). Inside a tile the loop runs Gaussian by
+// Gaussian over the pixels of the Gaussian's box (outside it alpha < 1/255 for o <= 1), which gives every
+// pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
+// transmittance and the number of list entries up to the last blended one; the backward walks each tile's
+// list back to front, recovering T by division, and adds one tile's worth of gradient per Gaussian to the
+// outputs with atomics: nothing per pixel-Gaussian pair is ever stored.
+
+#include <torch/extension.h>
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+constexpr int kTile = 16;
+constexpr int kTilePixels = kTile * kTile;
+constexpr double kAlphaThreshold = 1.0 / 255.0;
+constexpr double kMaxAlpha = 0.999;
+constexpr double kMinTransmittance = 1e-4;
+
+struct Grid {
+    int64_t width, height, tiles_x, tiles_y;
+    int64_t n_tiles() const { return tiles_x * tiles_y; }
+};
+
+Grid make_grid(int64_t width, int64_t height) {
+    return Grid{width, height, (width + kTile - 1) / kTile, (height + kTile - 1) / kTile};
+}
+
+// gsplat's isect_tiles box: [floor(c - r), ceil(c + r)) in tile units, clamped to the grid.
+inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& grid, int64_t box[4]) {
+    const double cx = mx / kTile, cy = my / kTile, hx = double(rx) / kTile, hy = double(ry) / kTile;
+    auto clampd = [](double v, int64_t hi) { return int64_t(std::min(std::max(v, 0.0), double(hi))); };
+    box[0] = clampd(std::floor(cx - hx), grid.tiles_x);
+    box[1] = clampd(std::ceil(cx + hx), grid.tiles_x);
+    box[2] = clampd(std::floor(cy - hy), grid.tiles_y);
+    box[3] = clampd(std::ceil(cy + hy), grid.tiles_y);
+}
+
+// Pixels of tile [x0, x1) × [y0, y1) that a Gaussian can reach (one pixel of margin against rounding).
+inline void pixel_box(double mx, double my, int32_t rx, int32_t ry, double opacity, int64_t x0, int64_t x1, int64_t y0,
+                      int64_t y1, int64_t out[4]) {
+    if (opacity > 1.0) {  // the radius bound assumes o <= 1; stay exact for any input
+        out[0] = x0, out[1] = x1, out[2] = y0, out[3] = y1;
+        return;
+    }
+    auto clampd = [](double v, int64_t lo, int64_t hi) { return int64_t(std::min(std::max(v, double(lo)), double(hi))); };
+    out[0] = clampd(std::ceil(mx - rx - 0.5) - 1.0, x0, x1);
+    out[1] = clampd(std::floor(mx + rx - 0.5) + 2.0, x0, x1);
+    out[2] = clampd(std::ceil(my - ry - 0.5) - 1.0, y0, y1);
+    out[3] = clampd(std::floor(my + ry - 0.5) + 2.0, y0, y1);
+}
+
+template <typename scalar_t>
+std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::Tensor& radii, const torch::Tensor& depths,
+                                    const Grid& grid) {
+    const int64_t C = means2d.size(0), N = means2d.size(1), n_tiles = grid.n_tiles();
+    const scalar_t* mean = means2d.data_ptr<scalar_t>();
+    const scalar_t* depth = depths.data_ptr<scalar_t>();
+    const int32_t* radius = radii.data_ptr<int32_t>();
+    auto offsets = torch::zeros({C, n_tiles + 1}, torch::kInt64);
+    int64_t* off = offsets.data_ptr<int64_t>();
+    int64_t total = 0;
+    std::vector<int64_t> camera_base(C + 1, 0);
+    for (int64_t c = 0; c < C; ++c) {
+        int64_t* counts = off + c * (n_tiles + 1) + 1;
+        for (int64_t g = 0; g < N; ++g) {
+            const int64_t i = c * N + g;
+            if (radius[2 * i] <= 0 || radius[2 * i + 1] <= 0) continue;
+            int64_t box[4];
+            tile_box(mean[2 * i], mean[2 * i + 1], radius[2 * i], radius[2 * i + 1], grid, box);
+            for (int64_t ty = box[2]; ty < box[3]; ++ty)
+                for (int64_t tx = box[0]; tx < box[1]; ++tx) ++counts[ty * grid.tiles_x + tx];
+        }
+        for (int64_t t = 0; t < n_tiles; ++t) counts[t] += counts[t - 1];  // counts[-1] is the row's leading 0
+        total += counts[n_tiles - 1];
+        camera_base[c + 1] = total;
+    }
+    auto ids = torch::empty({total}, torch::kInt32);
+    int32_t* id = ids.data_ptr<int32_t>();
+    for (int64_t c = 0; c < C; ++c) {
+        const int64_t* row = off + c * (n_tiles + 1);
+        std::vector<int64_t> cursor(row, row + n_tiles);
+        int32_t* out = id + camera_base[c];
+        for (int64_t g = 0; g < N; ++g) {  // ascending ids, so the stable sort below breaks depth ties by id
+            const int64_t i = c * N + g;
+            if (radius[2 * i] <= 0 || radius[2 * i + 1] <= 0) continue;
+            int64_t box[4];
+            tile_box(mean[2 * i], mean[2 * i + 1], radius[2 * i], radius[2 * i + 1], grid, box);
+            for (int64_t ty = box[2]; ty < box[3]; ++ty)
+                for (int64_t tx = box[0]; tx < box[1]; ++tx) out[cursor[ty * grid.tiles_x + tx]++] = int32_t(g);
+        }
+    }
+    // Offsets become absolute positions in `ids`.
+    for (int64_t c = 0; c < C; ++c)
+        for (int64_t t = 0; t <= n_tiles; ++t) off[c * (n_tiles + 1) + t] += camera_base[c];
+#pragma omp parallel for schedule(dynamic, 4) num_threads(at::get_num_threads())
+    for (int64_t job = 0; job < C * n_tiles; ++job) {
+        const int64_t c = job / n_tiles, t = job % n_tiles;
+        const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
+        const scalar_t* d = depth + c * N;
+        std::stable_sort(id + begin, id + end, [d](int32_t a, int32_t b) { return d[a] < d[b]; });
+    }
+    return {offsets, ids};
+}
+
+std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor radii, torch::Tensor depths, int64_t width,
+                                         int64_t height) {
+    const Grid grid = make_grid(width, height);
+    std::vector<torch::Tensor> result;
+    AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "bin_gaussians", [&] {
+        result = bin_impl<scalar_t>(means2d.contiguous(), radii.contiguous(), depths.contiguous(), grid);
+    });
+    return result;
+}
+
+template <typename scalar_t>
+void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
+                  const int32_t* radius, const int64_t* off, const int32_t* id, int64_t C, int64_t N, int64_t D,
+                  const Grid& grid, scalar_t* out_value, scalar_t* out_transmittance, int32_t* out_last,
+                  int64_t* blended) {
+    const int64_t n_tiles = grid.n_tiles();
+    int64_t blended_total = 0;
+#pragma omp parallel num_threads(at::get_num_threads()) reduction(+ : blended_total)
+    {
+        std::vector<scalar_t> T(kTilePixels), acc(kTilePixels * std::max<int64_t>(D, 1));
+        std::vector<int32_t> last(kTilePixels);
+        std::vector<char> done(kTilePixels);
+#pragma omp for schedule(dynamic, 1)
+        for (int64_t job = 0; job < C * n_tiles; ++job) {
+            const int64_t c = job / n_tiles, t = job % n_tiles;
+            const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
+            const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
+            const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
+            std::fill(T.begin(), T.end(), scalar_t(1));
+            std::fill(acc.begin(), acc.end(), scalar_t(0));
+            std::fill(last.begin(), last.end(), 0);
+            std::fill(done.begin(), done.end(), 0);
+            const int64_t active = (x1 - x0) * (y1 - y0);
+            int64_t n_done = 0;
+            for (int64_t k = begin; k < end && n_done < active; ++k) {
+                const int64_t i = c * N + id[k];
+                const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
+                const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
+                const scalar_t o = opac[i];
+                const scalar_t* v = value + i * D;
+                int64_t px[4];
+                pixel_box(mx, my, radius[2 * i], radius[2 * i + 1], o, x0, x1, y0, y1, px);
+                for (int64_t y = px[2]; y < px[3]; ++y) {
+                    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+                    for (int64_t x = px[0]; x < px[1]; ++x) {
+                        const int64_t p = (y - y0) * kTile + (x - x0);
+                        if (done[p]) continue;
+                        const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
+                        const scalar_t sigma = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), o * std::exp(-sigma));
+                        if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
+                        const scalar_t next_T = T[p] * (scalar_t(1) - alpha);
+                        if (next_T <= scalar_t(kMinTransmittance)) {
+                            done[p] = 1;
+                            ++n_done;
+                            continue;
+                        }
+                        const scalar_t w = alpha * T[p];
+                        scalar_t* a = acc.data() + p * D;
+                        for (int64_t d = 0; d < D; ++d) a[d] += w * v[d];
+                        T[p] = next_T;
+                        last[p] = int32_t(k - begin + 1);
+                        ++blended_total;
+                    }
+                }
+            }
+            for (int64_t y = y0; y < y1; ++y)
+                for (int64_t x = x0; x < x1; ++x) {
+                    const int64_t p = (y - y0) * kTile + (x - x0);
+                    const int64_t pix = (c * grid.height + y) * grid.width + x;
+                    out_transmittance[pix] = T[p];
+                    out_last[pix] = last[p];
+                    for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[p * D + d];
+                }
+        }
+    }
+    *blended = blended_total;
+}
+
+// Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar)).
+std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
+                                             torch::Tensor values, torch::Tensor radii, torch::Tensor offsets,
+                                             torch::Tensor ids, int64_t width, int64_t height) {
+    const Grid grid = make_grid(width, height);
+    const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
+    means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
+    values = values.contiguous(), radii = radii.contiguous();
+    auto options = means2d.options();
+    auto out_value = torch::empty({C, height, width, D}, options);
+    auto out_transmittance = torch::empty({C, height, width}, options);
+    auto out_last = torch::empty({C, height, width}, torch::kInt32);
+    auto blended = torch::zeros({}, torch::kInt64);
+    AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_forward", [&] {
+        forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
+                               values.data_ptr<scalar_t>(), radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+                               ids.data_ptr<int32_t>(), C, N, D, grid, out_value.data_ptr<scalar_t>(),
+                               out_transmittance.data_ptr<scalar_t>(), out_last.data_ptr<int32_t>(),
+                               blended.data_ptr<int64_t>());
+    });
+    return {out_value, out_transmittance, out_last, blended};
+}
+
+template <typename scalar_t>
+inline void atomic_add(scalar_t* target, scalar_t value) {
+#pragma omp atomic
+    *target += value;
+}
+
+template <typename scalar_t>
+void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
+                   const int32_t* radius, const int64_t* off, const int32_t* id, const scalar_t* transmittance,
+                   const int32_t* last_in, const scalar_t* grad_value, const scalar_t* grad_alpha, int64_t C, int64_t N,
+                   int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
+                   scalar_t* g_value) {
+    const int64_t n_tiles = grid.n_tiles();
+#pragma omp parallel num_threads(at::get_num_threads())
+    {
+        const int64_t Dp = std::max<int64_t>(D, 1);
+        std::vector<scalar_t> T(kTilePixels), S(kTilePixels * Dp), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
+        std::vector<int32_t> last(kTilePixels);
+#pragma omp for schedule(dynamic, 1)
+        for (int64_t job = 0; job < C * n_tiles; ++job) {
+            const int64_t c = job / n_tiles, t = job % n_tiles;
+            const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
+            const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
+            const int64_t begin = off[c * (n_tiles + 1) + t];
+            int32_t max_last = 0;
+            std::fill(last.begin(), last.end(), 0);
+            std::fill(S.begin(), S.end(), scalar_t(0));
+            for (int64_t y = y0; y < y1; ++y)
+                for (int64_t x = x0; x < x1; ++x) {
+                    const int64_t p = (y - y0) * kTile + (x - x0);
+                    const int64_t pix = (c * grid.height + y) * grid.width + x;
+                    T[p] = transmittance[pix];
+                    gAT[p] = grad_alpha[pix] * transmittance[pix];  // d(1 - T_final)/d alpha_i = T_final / (1 - alpha_i)
+                    last[p] = last_in[pix];
+                    max_last = std::max(max_last, last[p]);
+                    for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
+                }
+            for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
+                const int64_t g = id[begin + kk];
+                const int64_t i = c * N + g;
+                const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
+                const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
+                const scalar_t o = opac[i];
+                const scalar_t* v = value + i * D;
+                int64_t px[4];
+                pixel_box(mx, my, radius[2 * i], radius[2 * i + 1], o, x0, x1, y0, y1, px);
+                scalar_t gmx = 0, gmy = 0, ga = 0, gb = 0, gc = 0, go = 0;
+                std::fill(gv.begin(), gv.end(), scalar_t(0));
+                bool touched = false;
+                for (int64_t y = px[2]; y < px[3]; ++y) {
+                    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+                    for (int64_t x = px[0]; x < px[1]; ++x) {
+                        const int64_t p = (y - y0) * kTile + (x - x0);
+                        if (kk >= last[p]) continue;
+                        const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
+                        const scalar_t sigma = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+                        const scalar_t vis = std::exp(-sigma);
+                        const scalar_t raw = o * vis;
+                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
+                        if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
+                        touched = true;
+                        const scalar_t ra = scalar_t(1) / (scalar_t(1) - alpha);
+                        T[p] *= ra;  // transmittance in front of this fragment
+                        const scalar_t w = alpha * T[p];
+                        scalar_t g_alpha = gAT[p] * ra;
+                        scalar_t* s = S.data() + p * D;
+                        const scalar_t* gcp = gC.data() + p * D;
+                        for (int64_t d = 0; d < D; ++d) {
+                            g_alpha += gcp[d] * (T[p] * v[d] - s[d] * ra);
+                            gv[d] += w * gcp[d];
+                            s[d] += w * v[d];
+                        }
+                        if (raw <= scalar_t(kMaxAlpha)) {
+                            const scalar_t g_sigma = -raw * g_alpha;
+                            go += vis * g_alpha;
+                            ga += scalar_t(0.5) * g_sigma * dx * dx;
+                            gb += g_sigma * dx * dy;
+                            gc += scalar_t(0.5) * g_sigma * dy * dy;
+                            gmx += g_sigma * (ca * dx + cb * dy);
+                            gmy += g_sigma * (cb * dx + cc * dy);
+                        }
+                    }
+                }
+                if (!touched) continue;
+                atomic_add(g_mean + 2 * i, gmx);
+                atomic_add(g_mean + 2 * i + 1, gmy);
+                atomic_add(g_conic + 3 * i, ga);
+                atomic_add(g_conic + 3 * i + 1, gb);
+                atomic_add(g_conic + 3 * i + 2, gc);
+                atomic_add(g_opac + i, go);
+                for (int64_t d = 0; d < D; ++d) atomic_add(g_value + i * D + d, gv[d]);
+            }
+        }
+    }
+}
+
+// Returns gradients w.r.t. (means2d, conics, opacities, values).
+std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
+                                              torch::Tensor values, torch::Tensor radii, torch::Tensor offsets,
+                                              torch::Tensor ids, torch::Tensor transmittance, torch::Tensor last,
+                                              torch::Tensor grad_values, torch::Tensor grad_alpha, int64_t width,
+                                              int64_t height) {
+    const Grid grid = make_grid(width, height);
+    const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
+    means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
+    values = values.contiguous(), radii = radii.contiguous(), grad_values = grad_values.contiguous();
+    grad_alpha = grad_alpha.contiguous(), transmittance = transmittance.contiguous(), last = last.contiguous();
+    auto g_mean = torch::zeros_like(means2d), g_conic = torch::zeros_like(conics);
+    auto g_opac = torch::zeros_like(opacities), g_value = torch::zeros_like(values);
+    AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_backward", [&] {
+        backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
+                                values.data_ptr<scalar_t>(), radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+                                ids.data_ptr<int32_t>(), transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
+                                grad_values.data_ptr<scalar_t>(), grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
+                                g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
+                                g_value.data_ptr<scalar_t>());
+    });
+    return {g_mean, g_conic, g_opac, g_value};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+    m.def("bin_gaussians", &bin_gaussians, "Tile lists of Gaussians, depth-sorted per tile");
+    m.def("composite_forward", &composite_forward, "Front-to-back blending per tile");
+    m.def("composite_backward", &composite_backward, "Back-to-front gradient of the blending");
+}
