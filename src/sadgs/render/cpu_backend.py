@@ -70,14 +70,14 @@ class _Composite(torch.autograd.Function):
         ext = _extension()
         means2d, conics, opacities, values = (t.detach().contiguous() for t in (means2d, conics, opacities, values))
         offsets, ids = ext.bin_gaussians(means2d, radii.contiguous(), depths.detach().to(means2d.dtype).contiguous(), width, height)
-        rendered, transmittance, last, _ = ext.composite_forward(means2d, conics, opacities, values, radii, offsets, ids, width, height)
-        ctx.save_for_backward(means2d, conics, opacities, values, radii, offsets, ids, transmittance, last)
+        rendered, transmittance, last, _ = ext.composite_forward(means2d, conics, opacities, values, offsets, ids, width, height)
+        ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, transmittance, last)
         ctx.size = (width, height)
         return rendered, (1.0 - transmittance)[..., None]
 
     @staticmethod
     def backward(ctx: Any, grad_rendered, grad_alpha):  # type: ignore[override]
-        means2d, conics, opacities, values, radii, offsets, ids, transmittance, last = ctx.saved_tensors
+        means2d, conics, opacities, values, offsets, ids, transmittance, last = ctx.saved_tensors
         if grad_rendered is None:
             grad_rendered = torch.zeros(transmittance.shape + (values.shape[-1],), dtype=values.dtype)
         if grad_alpha is None:
@@ -86,7 +86,7 @@ class _Composite(torch.autograd.Function):
             grad_alpha = grad_alpha[..., 0]
         width, height = ctx.size
         grads = _extension().composite_backward(
-            means2d, conics, opacities, values, radii, offsets, ids, transmittance, last,
+            means2d, conics, opacities, values, offsets, ids, transmittance, last,
             grad_rendered.contiguous(), grad_alpha.contiguous(), width, height,
         )
         return (*grads, None, None, None, None)
@@ -113,4 +113,4 @@ def blended_pairs(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.
     m, cn, op = (t.detach().contiguous() for t in (means2d, conics, opacities))
     offsets, ids = ext.bin_gaussians(m, radii.contiguous(), depths.detach().to(m.dtype).contiguous(), width, height)
     empty = torch.zeros(m.shape[0], m.shape[1], 0, dtype=m.dtype)
-    return int(ext.composite_forward(m, cn, op, empty, radii.contiguous(), offsets, ids, width, height)[3])
+    return int(ext.composite_forward(m, cn, op, empty, offsets, ids, width, height)[3])

@@ -63,7 +63,13 @@ def project(
     rot = viewmats[:, :3, :3]
     trans = viewmats[:, :3, 3]
     means_c = torch.einsum("cij,nj->cni", rot, means) + trans[:, None, :]
-    covars_c = torch.einsum("cij,njk,clk->cnil", rot, covariances(quats, scales), rot)
+    # Σ_cam = M Mᵀ with M = R_view R_q S; the 2×2 projection J Σ_cam Jᵀ is written out elementwise because
+    # batched 3×3 matmuls over C·N tiny matrices are slow on the CPU.
+    m_world = quat_to_rotmat(quats) * scales[..., None, :]  # (N, 3, 3)
+    m_cam = torch.einsum("cij,njk->cnik", rot, m_world)  # (C, N, 3, 3)
+    r0, r1, r2 = m_cam.unbind(-2)
+    s00, s01, s02 = (r0 * r0).sum(-1), (r0 * r1).sum(-1), (r0 * r2).sum(-1)
+    s11, s12, s22 = (r1 * r1).sum(-1), (r1 * r2).sum(-1), (r2 * r2).sum(-1)
     x, y, z = means_c.unbind(-1)
     in_depth = (z >= near_plane) & (z <= far_plane)
     # Gaussians outside the depth range are invalid; give them a harmless z so no inf/NaN enters the graph.
@@ -77,14 +83,12 @@ def project(
     rz = 1.0 / z_safe
     tx = z_safe * torch.minimum(lim_x_pos, torch.maximum(-lim_x_neg, x * rz))
     ty = z_safe * torch.minimum(lim_y_pos, torch.maximum(-lim_y_neg, y * rz))
-    zeros = torch.zeros_like(z_safe)
-    jac = torch.stack(
-        [fx * rz, zeros, -fx * tx * rz * rz, zeros, fy * rz, -fy * ty * rz * rz], dim=-1
-    ).reshape(z.shape + (2, 3))
-    cov2d = jac @ covars_c @ jac.transpose(-1, -2)
-    a = cov2d[..., 0, 0] + eps2d
-    b = cov2d[..., 0, 1]
-    c = cov2d[..., 1, 1] + eps2d
+    # J = [[j00, 0, j02], [0, j11, j12]]
+    j00, j11 = fx * rz, fy * rz
+    j02, j12 = -fx * tx * rz * rz, -fy * ty * rz * rz
+    a = j00 * j00 * s00 + 2 * j00 * j02 * s02 + j02 * j02 * s22 + eps2d
+    b = j00 * j11 * s01 + j00 * j12 * s02 + j02 * j11 * s12 + j02 * j12 * s22
+    c = j11 * j11 * s11 + 2 * j11 * j12 * s12 + j12 * j12 * s22 + eps2d
     det = a * c - b * b
     means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)
 

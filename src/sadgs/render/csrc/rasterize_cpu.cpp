@@ -4,8 +4,8 @@
 // Semantics are gsplat 1.5.3's classic kernel: alpha = min(0.999, o * exp(-sigma)) at pixel centres (+0.5),
 // fragments with sigma < 0 or alpha < 1/255 skipped, a pixel stops at the first fragment whose
 // T * (1 - alpha) would be <= 1e-4 (that fragment is not blended). Inside a tile the loop runs Gaussian by
-// Gaussian over the pixels of the Gaussian's box (outside it alpha < 1/255 for o <= 1), which gives every
-// pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
+// Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
+// every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
 // list back to front, recovering T by division, and adds one tile's worth of gradient per Gaussian to the
 // outputs with atomics: nothing per pixel-Gaussian pair is ever stored.
@@ -46,19 +46,57 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
     box[3] = clampd(std::ceil(cy + hy), grid.tiles_y);
 }
 
-// Pixels of tile [x0, x1) × [y0, y1) that a Gaussian can reach (one pixel of margin against rounding).
-inline void pixel_box(double mx, double my, int32_t rx, int32_t ry, double opacity, int64_t x0, int64_t x1, int64_t y0,
-                      int64_t y1, int64_t out[4]) {
-    if (opacity > 1.0) {  // the radius bound assumes o <= 1; stay exact for any input
-        out[0] = x0, out[1] = x1, out[2] = y0, out[3] = y1;
-        return;
+// The pixels of tile [x0, x1) × [y0, y1) where a Gaussian can reach alpha >= 1/255, row by row: the
+// ellipse sigma <= ln(255 o) (slightly enlarged against rounding), so that alpha is only evaluated where it
+// can matter. Pixels outside it have alpha < 1/255 and are skipped by every backend, so this is exact.
+struct Footprint {
+    bool exact_rows;  // false: the conic is not positive definite; visit the whole tile and let alpha decide
+    double mx, my, a, b, c, sigma_cut;
+    int64_t x0, x1, y_begin, y_end;
+
+    Footprint(double mx_, double my_, double a_, double b_, double c_, double opacity, int64_t x0_, int64_t x1_,
+              int64_t y0, int64_t y1)
+        : mx(mx_), my(my_), a(a_), b(b_), c(c_), x0(x0_), x1(x1_) {
+        const double det = a * c - b * b;
+        exact_rows = a > 0 && det > 0 && std::isfinite(det);
+        y_begin = y0, y_end = y1;
+        if (!(opacity > 0)) {  // alpha is 0 everywhere
+            y_end = y_begin;
+            return;
+        }
+        sigma_cut = std::log(255.0 * opacity) + 1e-2;
+        if (sigma_cut < 0) {  // alpha < 1/255 everywhere
+            y_end = y_begin;
+            return;
+        }
+        if (exact_rows) {
+            const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
+            y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
+            y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
+        }
     }
-    auto clampd = [](double v, int64_t lo, int64_t hi) { return int64_t(std::min(std::max(v, double(lo)), double(hi))); };
-    out[0] = clampd(std::ceil(mx - rx - 0.5) - 1.0, x0, x1);
-    out[1] = clampd(std::floor(mx + rx - 0.5) + 2.0, x0, x1);
-    out[2] = clampd(std::ceil(my - ry - 0.5) - 1.0, y0, y1);
-    out[3] = clampd(std::floor(my + ry - 0.5) + 2.0, y0, y1);
-}
+
+    static int64_t clamp_index(double v, int64_t lo, int64_t hi) {
+        return int64_t(std::min(std::max(v, double(lo)), double(hi)));
+    }
+
+    // Columns [begin, end) of row y.
+    void row(int64_t y, int64_t& begin, int64_t& end) const {
+        if (!exact_rows) {
+            begin = x0, end = x1;
+            return;
+        }
+        const double v = (double(y) + 0.5) - my;
+        const double disc = b * b * v * v - a * (c * v * v - 2.0 * sigma_cut);
+        if (disc < 0) {
+            begin = end = x0;
+            return;
+        }
+        const double root = std::sqrt(disc);
+        begin = clamp_index(std::ceil(mx + (-b * v - root) / a - 0.5 - 1e-3), x0, x1);
+        end = clamp_index(std::floor(mx + (-b * v + root) / a - 0.5 + 1e-3) + 1.0, x0, x1);
+    }
+};
 
 template <typename scalar_t>
 std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::Tensor& radii, const torch::Tensor& depths,
@@ -125,7 +163,7 @@ std::vector<torch::Tensor> bin_gaussians(torch::Tensor means2d, torch::Tensor ra
 
 template <typename scalar_t>
 void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
-                  const int32_t* radius, const int64_t* off, const int32_t* id, int64_t C, int64_t N, int64_t D,
+                  const int64_t* off, const int32_t* id, int64_t C, int64_t N, int64_t D,
                   const Grid& grid, scalar_t* out_value, scalar_t* out_transmittance, int32_t* out_last,
                   int64_t* blended) {
     const int64_t n_tiles = grid.n_tiles();
@@ -153,11 +191,12 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
                 const scalar_t o = opac[i];
                 const scalar_t* v = value + i * D;
-                int64_t px[4];
-                pixel_box(mx, my, radius[2 * i], radius[2 * i + 1], o, x0, x1, y0, y1, px);
-                for (int64_t y = px[2]; y < px[3]; ++y) {
+                const Footprint foot(mx, my, ca, cb, cc, o, x0, x1, y0, y1);
+                for (int64_t y = foot.y_begin; y < foot.y_end; ++y) {
                     const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-                    for (int64_t x = px[0]; x < px[1]; ++x) {
+                    int64_t x_begin, x_end;
+                    foot.row(y, x_begin, x_end);
+                    for (int64_t x = x_begin; x < x_end; ++x) {
                         const int64_t p = (y - y0) * kTile + (x - x0);
                         if (done[p]) continue;
                         const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
@@ -172,6 +211,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                         }
                         const scalar_t w = alpha * T[p];
                         scalar_t* a = acc.data() + p * D;
+#pragma omp simd
                         for (int64_t d = 0; d < D; ++d) a[d] += w * v[d];
                         T[p] = next_T;
                         last[p] = int32_t(k - begin + 1);
@@ -194,12 +234,12 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
 
 // Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar)).
 std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
-                                             torch::Tensor values, torch::Tensor radii, torch::Tensor offsets,
-                                             torch::Tensor ids, int64_t width, int64_t height) {
+                                             torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
+                                             int64_t width, int64_t height) {
     const Grid grid = make_grid(width, height);
     const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
     means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
-    values = values.contiguous(), radii = radii.contiguous();
+    values = values.contiguous();
     auto options = means2d.options();
     auto out_value = torch::empty({C, height, width, D}, options);
     auto out_transmittance = torch::empty({C, height, width}, options);
@@ -207,8 +247,8 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tenso
     auto blended = torch::zeros({}, torch::kInt64);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_forward", [&] {
         forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
-                               values.data_ptr<scalar_t>(), radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
-                               ids.data_ptr<int32_t>(), C, N, D, grid, out_value.data_ptr<scalar_t>(),
+                               values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                               C, N, D, grid, out_value.data_ptr<scalar_t>(),
                                out_transmittance.data_ptr<scalar_t>(), out_last.data_ptr<int32_t>(),
                                blended.data_ptr<int64_t>());
     });
@@ -223,7 +263,7 @@ inline void atomic_add(scalar_t* target, scalar_t value) {
 
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
-                   const int32_t* radius, const int64_t* off, const int32_t* id, const scalar_t* transmittance,
+                   const int64_t* off, const int32_t* id, const scalar_t* transmittance,
                    const int32_t* last_in, const scalar_t* grad_value, const scalar_t* grad_alpha, int64_t C, int64_t N,
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
@@ -259,14 +299,15 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
                 const scalar_t o = opac[i];
                 const scalar_t* v = value + i * D;
-                int64_t px[4];
-                pixel_box(mx, my, radius[2 * i], radius[2 * i + 1], o, x0, x1, y0, y1, px);
+                const Footprint foot(mx, my, ca, cb, cc, o, x0, x1, y0, y1);
                 scalar_t gmx = 0, gmy = 0, ga = 0, gb = 0, gc = 0, go = 0;
                 std::fill(gv.begin(), gv.end(), scalar_t(0));
                 bool touched = false;
-                for (int64_t y = px[2]; y < px[3]; ++y) {
+                for (int64_t y = foot.y_begin; y < foot.y_end; ++y) {
                     const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-                    for (int64_t x = px[0]; x < px[1]; ++x) {
+                    int64_t x_begin, x_end;
+                    foot.row(y, x_begin, x_end);
+                    for (int64_t x = x_begin; x < x_end; ++x) {
                         const int64_t p = (y - y0) * kTile + (x - x0);
                         if (kk >= last[p]) continue;
                         const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
@@ -282,6 +323,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                         scalar_t g_alpha = gAT[p] * ra;
                         scalar_t* s = S.data() + p * D;
                         const scalar_t* gcp = gC.data() + p * D;
+#pragma omp simd reduction(+ : g_alpha)
                         for (int64_t d = 0; d < D; ++d) {
                             g_alpha += gcp[d] * (T[p] * v[d] - s[d] * ra);
                             gv[d] += w * gcp[d];
@@ -313,21 +355,21 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
 
 // Returns gradients w.r.t. (means2d, conics, opacities, values).
 std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
-                                              torch::Tensor values, torch::Tensor radii, torch::Tensor offsets,
-                                              torch::Tensor ids, torch::Tensor transmittance, torch::Tensor last,
+                                              torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
+                                              torch::Tensor transmittance, torch::Tensor last,
                                               torch::Tensor grad_values, torch::Tensor grad_alpha, int64_t width,
                                               int64_t height) {
     const Grid grid = make_grid(width, height);
     const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
     means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
-    values = values.contiguous(), radii = radii.contiguous(), grad_values = grad_values.contiguous();
+    values = values.contiguous(), grad_values = grad_values.contiguous();
     grad_alpha = grad_alpha.contiguous(), transmittance = transmittance.contiguous(), last = last.contiguous();
     auto g_mean = torch::zeros_like(means2d), g_conic = torch::zeros_like(conics);
     auto g_opac = torch::zeros_like(opacities), g_value = torch::zeros_like(values);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_backward", [&] {
         backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
-                                values.data_ptr<scalar_t>(), radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
-                                ids.data_ptr<int32_t>(), transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
+                                values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                                transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
                                 grad_values.data_ptr<scalar_t>(), grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
                                 g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
                                 g_value.data_ptr<scalar_t>());
