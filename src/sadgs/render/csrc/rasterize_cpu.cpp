@@ -17,6 +17,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -26,6 +27,42 @@ constexpr int kTilePixels = kTile * kTile;
 constexpr double kAlphaThreshold = 1.0 / 255.0;
 constexpr double kMaxAlpha = 0.999;
 constexpr double kMinTransmittance = 1e-4;
+
+// exp for float that the compiler can vectorise (glibc's expf is a scalar call): e^x = 2^n · e^r with
+// |r| ≤ ln2/2, Cephes' degree-6 polynomial for e^r; relative error about 2e-7 for x in [-87, 88].
+inline float exp_simd(float x) {
+    x = std::min(std::max(x, -87.0f), 88.0f);
+    const float shifter = 12582912.0f;  // 1.5 · 2^23: adding it rounds to the nearest integer
+    const float n = (x * 1.44269504088896341f + shifter) - shifter;
+    const float r = (x - n * 0.693359375f) - n * -2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * r * r + r + 1.0f;
+    const int32_t bits = (int32_t(n) + 127) << 23;
+    float scale;
+    std::memcpy(&scale, &bits, sizeof(scale));
+    return p * scale;
+}
+inline double exp_simd(double x) { return std::exp(x); }
+
+// sigma and exp(-sigma) for the pixels [x_begin, x_end) of row y (at most one tile wide), in one SIMD pass.
+template <typename scalar_t>
+inline void row_falloff(scalar_t mx, scalar_t my, scalar_t ca, scalar_t cb, scalar_t cc, int64_t y, int64_t x_begin,
+                        int64_t x_end, scalar_t* sigma, scalar_t* vis) {
+    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+    const int32_t count = int32_t(x_end - x_begin), first = int32_t(x_begin);
+#pragma omp simd
+    for (int32_t j = 0; j < count; ++j) {
+        const scalar_t dx = mx - (scalar_t(first + j) + scalar_t(0.5));
+        const scalar_t s = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+        sigma[j] = s;
+        vis[j] = exp_simd(-s);
+    }
+}
 
 struct Grid {
     int64_t width, height, tiles_x, tiles_y;
@@ -173,6 +210,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
         std::vector<scalar_t> T(kTilePixels), acc(kTilePixels * std::max<int64_t>(D, 1));
         std::vector<int32_t> last(kTilePixels);
         std::vector<char> done(kTilePixels);
+        scalar_t sigma_row[kTile], vis_row[kTile];
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
@@ -193,15 +231,15 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 const scalar_t* v = value + i * D;
                 const Footprint foot(mx, my, ca, cb, cc, o, x0, x1, y0, y1);
                 for (int64_t y = foot.y_begin; y < foot.y_end; ++y) {
-                    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
                     int64_t x_begin, x_end;
                     foot.row(y, x_begin, x_end);
+                    if (x_begin >= x_end) continue;
+                    row_falloff(mx, my, ca, cb, cc, y, x_begin, x_end, sigma_row, vis_row);
                     for (int64_t x = x_begin; x < x_end; ++x) {
                         const int64_t p = (y - y0) * kTile + (x - x0);
                         if (done[p]) continue;
-                        const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
-                        const scalar_t sigma = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), o * std::exp(-sigma));
+                        const scalar_t sigma = sigma_row[x - x_begin];
+                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), o * vis_row[x - x_begin]);
                         if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
                         const scalar_t next_T = T[p] * (scalar_t(1) - alpha);
                         if (next_T <= scalar_t(kMinTransmittance)) {
@@ -273,6 +311,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
         const int64_t Dp = std::max<int64_t>(D, 1);
         std::vector<scalar_t> T(kTilePixels), S(kTilePixels * Dp), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
         std::vector<int32_t> last(kTilePixels);
+        scalar_t sigma_row[kTile], vis_row[kTile];
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
@@ -307,12 +346,14 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
                     int64_t x_begin, x_end;
                     foot.row(y, x_begin, x_end);
+                    if (x_begin >= x_end) continue;
+                    row_falloff(mx, my, ca, cb, cc, y, x_begin, x_end, sigma_row, vis_row);
                     for (int64_t x = x_begin; x < x_end; ++x) {
                         const int64_t p = (y - y0) * kTile + (x - x0);
                         if (kk >= last[p]) continue;
                         const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
-                        const scalar_t sigma = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-                        const scalar_t vis = std::exp(-sigma);
+                        const scalar_t sigma = sigma_row[x - x_begin];
+                        const scalar_t vis = vis_row[x - x_begin];
                         const scalar_t raw = o * vis;
                         const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
                         if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
