@@ -87,29 +87,43 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
 // ellipse sigma <= ln(255 o) (slightly enlarged against rounding), so that alpha is only evaluated where it
 // can matter. Pixels outside it have alpha < 1/255 and are skipped by every backend, so this is exact.
 struct Footprint {
-    bool exact_rows;  // false: the conic is not positive definite; visit the whole tile and let alpha decide
-    double mx, my, a, b, c, sigma_cut;
-    int64_t x0, x1, y_begin, y_end;
+    int64_t y_begin, y_end;
+    int32_t row_begin[kTile], row_end[kTile];  // columns [row_begin, row_end) of row y_begin + r, absolute
 
-    Footprint(double mx_, double my_, double a_, double b_, double c_, double opacity, int64_t x0_, int64_t x1_,
-              int64_t y0, int64_t y1)
-        : mx(mx_), my(my_), a(a_), b(b_), c(c_), x0(x0_), x1(x1_) {
-        const double det = a * c - b * b;
-        exact_rows = a > 0 && det > 0 && std::isfinite(det);
+    Footprint(double mx, double my, double a, double b, double c, double opacity, int64_t x0, int64_t x1, int64_t y0,
+              int64_t y1) {
         y_begin = y0, y_end = y1;
         if (!(opacity > 0)) {  // alpha is 0 everywhere
             y_end = y_begin;
             return;
         }
-        sigma_cut = std::log(255.0 * opacity) + 1e-2;
+        const double sigma_cut = std::log(255.0 * opacity) + 1e-2;
         if (sigma_cut < 0) {  // alpha < 1/255 everywhere
             y_end = y_begin;
             return;
         }
-        if (exact_rows) {
-            const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
-            y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
-            y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
+        const double det = a * c - b * b;
+        if (!(a > 0 && det > 0 && std::isfinite(det))) {  // not positive definite: visit the tile, alpha decides
+            for (int64_t r = 0; r < y1 - y0; ++r) row_begin[r] = int32_t(x0), row_end[r] = int32_t(x1);
+            return;
+        }
+        const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
+        y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
+        y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
+        const double inv_a = 1.0 / a, two_cut = 2.0 * sigma_cut;
+        const int32_t rows = int32_t(y_end - y_begin), first = int32_t(y_begin);
+        double lo[kTile], hi[kTile];
+#pragma omp simd
+        for (int32_t r = 0; r < rows; ++r) {
+            const double v = (double(first + r) + 0.5) - my;
+            const double disc = std::max(b * b * v * v - a * (c * v * v - two_cut), 0.0);
+            const double root = std::sqrt(disc);
+            lo[r] = mx + (-b * v - root) * inv_a - 0.5 - 1e-3;
+            hi[r] = mx + (-b * v + root) * inv_a - 0.5 + 1e-3;
+        }
+        for (int32_t r = 0; r < rows; ++r) {
+            row_begin[r] = int32_t(clamp_index(std::ceil(lo[r]), x0, x1));
+            row_end[r] = int32_t(clamp_index(std::floor(hi[r]) + 1.0, x0, x1));
         }
     }
 
@@ -117,21 +131,8 @@ struct Footprint {
         return int64_t(std::min(std::max(v, double(lo)), double(hi)));
     }
 
-    // Columns [begin, end) of row y.
     void row(int64_t y, int64_t& begin, int64_t& end) const {
-        if (!exact_rows) {
-            begin = x0, end = x1;
-            return;
-        }
-        const double v = (double(y) + 0.5) - my;
-        const double disc = b * b * v * v - a * (c * v * v - 2.0 * sigma_cut);
-        if (disc < 0) {
-            begin = end = x0;
-            return;
-        }
-        const double root = std::sqrt(disc);
-        begin = clamp_index(std::ceil(mx + (-b * v - root) / a - 0.5 - 1e-3), x0, x1);
-        end = clamp_index(std::floor(mx + (-b * v + root) / a - 0.5 + 1e-3) + 1.0, x0, x1);
+        begin = row_begin[y - y_begin], end = row_end[y - y_begin];
     }
 };
 
