@@ -294,11 +294,24 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tenso
     return {out_value, out_transmittance, out_last, blended};
 }
 
+// Gradient sums of one thread: straight into the outputs (thread 0, or the only thread), into a private
+// copy that is added to the outputs at the end, or, when private copies would be too big, with atomics.
 template <typename scalar_t>
-inline void atomic_add(scalar_t* target, scalar_t value) {
+struct GradientSink {
+    scalar_t *mean, *conic, *opac, *value;
+    bool atomic;
+
+    void add(scalar_t* target, scalar_t v) const {
+        if (atomic) {
 #pragma omp atomic
-    *target += value;
-}
+            *target += v;
+        } else {
+            *target += v;
+        }
+    }
+};
+
+constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
@@ -307,8 +320,20 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles();
-#pragma omp parallel num_threads(at::get_num_threads())
+    const int threads = std::max(1, at::get_num_threads());
+    const int64_t per_copy = C * N * (6 + D);
+    const bool private_copies =
+        threads > 1 && int64_t(threads - 1) * per_copy * int64_t(sizeof(scalar_t)) <= kMaxPrivateGradientBytes;
+    std::vector<std::vector<scalar_t>> copies(private_copies ? threads - 1 : 0);
+#pragma omp parallel num_threads(threads)
     {
+        const int thread = omp_get_thread_num();
+        GradientSink<scalar_t> sink{g_mean, g_conic, g_opac, g_value, threads > 1 && !private_copies};
+        if (private_copies && thread > 0) {
+            std::vector<scalar_t>& copy = copies[thread - 1];
+            copy.assign(per_copy, scalar_t(0));
+            sink = {copy.data(), copy.data() + 2 * C * N, copy.data() + 5 * C * N, copy.data() + 6 * C * N, false};
+        }
         const int64_t Dp = std::max<int64_t>(D, 1);
         std::vector<scalar_t> T(kTilePixels), S(kTilePixels * Dp), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
         std::vector<int32_t> last(kTilePixels);
@@ -383,14 +408,25 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     }
                 }
                 if (!touched) continue;
-                atomic_add(g_mean + 2 * i, gmx);
-                atomic_add(g_mean + 2 * i + 1, gmy);
-                atomic_add(g_conic + 3 * i, ga);
-                atomic_add(g_conic + 3 * i + 1, gb);
-                atomic_add(g_conic + 3 * i + 2, gc);
-                atomic_add(g_opac + i, go);
-                for (int64_t d = 0; d < D; ++d) atomic_add(g_value + i * D + d, gv[d]);
+                sink.add(sink.mean + 2 * i, gmx);
+                sink.add(sink.mean + 2 * i + 1, gmy);
+                sink.add(sink.conic + 3 * i, ga);
+                sink.add(sink.conic + 3 * i + 1, gb);
+                sink.add(sink.conic + 3 * i + 2, gc);
+                sink.add(sink.opac + i, go);
+                for (int64_t d = 0; d < D; ++d) sink.add(sink.value + i * D + d, gv[d]);
             }
+        }
+    }
+    const int64_t CN = C * N;
+    for (const std::vector<scalar_t>& copy : copies) {
+        const scalar_t* src = copy.data();
+#pragma omp parallel for num_threads(threads) schedule(static)
+        for (int64_t e = 0; e < per_copy; ++e) {
+            if (e < 2 * CN) g_mean[e] += src[e];
+            else if (e < 5 * CN) g_conic[e - 2 * CN] += src[e];
+            else if (e < 6 * CN) g_opac[e - 5 * CN] += src[e];
+            else g_value[e - 6 * CN] += src[e];
         }
     }
 }
