@@ -21,8 +21,10 @@ from typing import Any, Optional
 import torch
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
-CFLAGS = ["-O3", "-fopenmp"]
-"""The source is C++17; torch's own default standard (C++20 for torch 2.15) is left in place for its headers."""
+CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
+"""-fno-trapping-math (no FP traps; results unchanged) lets GCC vectorise the clamped exp; -ffast-math gave no
+measurable gain and no -march, so one build runs on any x86-64. The source is C++17; torch's own default
+standard (C++20 for torch 2.15) is left in place for its headers."""
 
 
 def cache_root() -> Path:

@@ -64,6 +64,18 @@ inline void row_falloff(scalar_t mx, scalar_t my, scalar_t ca, scalar_t cb, scal
     }
 }
 
+// Tile lists are in depth order, so each Gaussian's data is a cache miss: fetch a few entries ahead.
+constexpr int64_t kPrefetchAhead = 4;
+
+template <typename scalar_t>
+inline void prefetch_gaussian(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
+                              int64_t i, int64_t D) {
+    __builtin_prefetch(mean + 2 * i);
+    __builtin_prefetch(conic + 3 * i);
+    __builtin_prefetch(opac + i);
+    for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d);
+}
+
 struct Grid {
     int64_t width, height, tiles_x, tiles_y;
     int64_t n_tiles() const { return tiles_x * tiles_y; }
@@ -225,6 +237,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             const int64_t active = (x1 - x0) * (y1 - y0);
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
+                if (k + kPrefetchAhead < end) prefetch_gaussian(mean, conic, opac, value, c * N + id[k + kPrefetchAhead], D);
                 const int64_t i = c * N + id[k];
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
@@ -358,6 +371,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
+                if (kk >= kPrefetchAhead) prefetch_gaussian(mean, conic, opac, value, c * N + id[begin + kk - kPrefetchAhead], D);
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
