@@ -76,6 +76,14 @@ inline void prefetch_gaussian(const scalar_t* mean, const scalar_t* conic, const
     for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d);
 }
 
+template <typename scalar_t>
+inline void prefetch_for_write(scalar_t* mean, scalar_t* conic, scalar_t* opac, scalar_t* value, int64_t i, int64_t D) {
+    __builtin_prefetch(mean + 2 * i, 1);
+    __builtin_prefetch(conic + 3 * i, 1);
+    __builtin_prefetch(opac + i, 1);
+    for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d, 1);
+}
+
 struct Grid {
     int64_t width, height, tiles_x, tiles_y;
     int64_t n_tiles() const { return tiles_x * tiles_y; }
@@ -371,7 +379,11 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
-                if (kk >= kPrefetchAhead) prefetch_gaussian(mean, conic, opac, value, c * N + id[begin + kk - kPrefetchAhead], D);
+                if (kk >= kPrefetchAhead) {
+                    const int64_t ahead = c * N + id[begin + kk - kPrefetchAhead];
+                    prefetch_gaussian(mean, conic, opac, value, ahead, D);
+                    prefetch_for_write(sink.mean, sink.conic, sink.opac, sink.value, ahead, D);
+                }
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
