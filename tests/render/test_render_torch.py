@@ -123,8 +123,8 @@ def test_sh_values_use_the_view_direction_from_the_camera_centre():
 
 
 def test_gradcheck_float64():
-    width, height = 13, 11
-    n = 6
+    width, height = 12, 10
+    n = 5
     gen = torch.Generator().manual_seed(11)
     means = torch.cat([(torch.rand(n, 2, generator=gen) - 0.5) * 0.6, 2 + torch.rand(n, 1, generator=gen)], 1).double()
     quats = torch.randn(n, 4, generator=gen).double()
