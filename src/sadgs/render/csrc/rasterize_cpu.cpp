@@ -7,8 +7,9 @@
 // Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
 // every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
-// list back to front, recovering T by division, and adds one tile's worth of gradient per Gaussian to the
-// outputs with atomics: nothing per pixel-Gaussian pair is ever stored.
+// list back to front, recovering T by division, sums each Gaussian's gradient over the tile's pixels and adds
+// it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
+// nothing per pixel-Gaussian pair is ever stored.
 
 #include <torch/extension.h>
 
