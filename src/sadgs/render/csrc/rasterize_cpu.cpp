@@ -7,8 +7,9 @@
 // Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
 // every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
-// list back to front, recovering T by division, and adds one tile's worth of gradient per Gaussian to the
-// outputs with atomics: nothing per pixel-Gaussian pair is ever stored.
+// list back to front, recovering T by division, sums each Gaussian's gradient over the tile's pixels and adds
+// it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
+// nothing per pixel-Gaussian pair is ever stored.
 
 #include <torch/extension.h>
 
@@ -74,6 +75,14 @@ inline void prefetch_gaussian(const scalar_t* mean, const scalar_t* conic, const
     __builtin_prefetch(conic + 3 * i);
     __builtin_prefetch(opac + i);
     for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d);
+}
+
+template <typename scalar_t>
+inline void prefetch_for_write(scalar_t* mean, scalar_t* conic, scalar_t* opac, scalar_t* value, int64_t i, int64_t D) {
+    __builtin_prefetch(mean + 2 * i, 1);
+    __builtin_prefetch(conic + 3 * i, 1);
+    __builtin_prefetch(opac + i, 1);
+    for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d, 1);
 }
 
 struct Grid {
@@ -371,7 +380,11 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
-                if (kk >= kPrefetchAhead) prefetch_gaussian(mean, conic, opac, value, c * N + id[begin + kk - kPrefetchAhead], D);
+                if (kk >= kPrefetchAhead) {
+                    const int64_t ahead = c * N + id[begin + kk - kPrefetchAhead];
+                    prefetch_gaussian(mean, conic, opac, value, ahead, D);
+                    prefetch_for_write(sink.mean, sink.conic, sink.opac, sink.value, ahead, D);
+                }
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
