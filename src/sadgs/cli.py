@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
+    "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""

@@ -1,0 +1,100 @@
+"""The geometry stage end to end: scene → trained Gaussians, checkpoint, metrics and figures in RUN/geometry."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Optional
+
+from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, from_dict, preset, to_dict
+from sadgs.errors import input_error
+from sadgs.io import write_json
+from sadgs.runs import RunFolder
+
+STAGE = "geometry"
+
+
+def _differences(a: Any, b: Any, prefix: str) -> list[str]:
+    da, db = to_dict(a), to_dict(b)
+    out = []
+
+    def walk(x: dict, y: dict, path: str) -> None:
+        for key in x:
+            if isinstance(x[key], dict):
+                walk(x[key], y.get(key, {}), f"{path}.{key}")
+            elif x[key] != y.get(key):
+                out.append(f"{path}.{key}")
+
+    walk(da, db, prefix)
+    return out
+
+
+def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfig, *, resume: bool = False,
+                 preset_name: str = "paper", on_step: Optional[Any] = None, progress: bool = True,
+                 device: str = "cpu") -> dict[str, Any]:
+    """Train (or resume) the RGB Gaussian field of the scene at `data` into `out/geometry`; return metrics.
+
+    KeyboardInterrupt (Ctrl-C, or raised by `on_step`) writes `checkpoint.pt`, marks the stage interrupted
+    and propagates; `resume=True` continues from that checkpoint with the configuration stored in it.
+    """
+    from sadgs.gaussians.ply import save_ply
+    from sadgs.geometry.evaluate import evaluate_views, plot_training_curve
+    from sadgs.geometry.trainer import GeometryTrainer, load_checkpoint
+    from sadgs.scene import load_scene
+
+    run = RunFolder(out)
+    stage_dir = run.root / STAGE
+    checkpoint_path = stage_dir / "checkpoint.pt"
+    state = None
+    if resume:
+        state = load_checkpoint(checkpoint_path)
+        saved_cfg = from_dict(GeometryConfig, state["geometry_config"])
+        saved_data = from_dict(DataConfig, state["data_config"])
+        ignored = _differences(cfg, saved_cfg, "geometry") + _differences(data_cfg, saved_data, "data")
+        if ignored:
+            print(f"resuming with the checkpoint's settings; ignoring the command line's {', '.join(ignored)}")
+        cfg, data_cfg = saved_cfg, saved_data
+    elif checkpoint_path.exists() and run.stage_status(STAGE) in ("running", "interrupted"):
+        raise input_error(checkpoint_path, "an unfinished geometry run is here",
+                          "pass --resume to continue it, or delete the folder to start over")
+
+    scene = load_scene(Path(data), data_cfg)
+    run.set_data(data)
+    pipeline = run.load_config() if run.config_path.exists() else preset(preset_name)
+    run.save_config(dataclasses.replace(pipeline, data=data_cfg, geometry=cfg))
+
+    with run.stage(STAGE) as rec:
+        trainer = GeometryTrainer(scene, cfg, data_cfg, device=device)
+        if state is not None:
+            trainer.load_state_dict(state, checkpoint_path)
+        trainer.train(checkpoint_path=checkpoint_path, on_step=on_step, progress=progress)
+        trainer.save_checkpoint(checkpoint_path)
+        rec.output(checkpoint_path)
+
+        ply_path = stage_dir / "point_cloud.ply"
+        save_ply(ply_path, trainer.gaussians().to("cpu"))
+        rec.output(ply_path)
+
+        evaluation = evaluate_views(trainer, scene.test_cameras, data_cfg.max_cache_gb, stage_dir / "renders")
+        curve_path = stage_dir / "training_curve.png"
+        plot_training_curve(trainer.history, curve_path)
+        rec.output(curve_path)
+
+        metrics = {
+            "psnr": evaluation["psnr"],
+            "ssim": evaluation["ssim"],
+            "lpips": evaluation["lpips"],
+            "n_test_views": evaluation["n_views"],
+            "n_gaussians": len(trainer),
+            "iterations": trainer.step,
+            "train_seconds": round(trainer.train_seconds, 3),
+            "it_per_s": round(trainer.step / trainer.train_seconds, 3) if trainer.train_seconds > 0 else None,
+            "backend": cfg.backend,
+            "resolution": [scene.cameras[0].width, scene.cameras[0].height],
+            "views": evaluation["views"],
+        }
+        metrics_path = stage_dir / "metrics.json"
+        write_json(metrics_path, metrics)
+        rec.output(metrics_path)
+        rec.metrics.update({k: metrics[k] for k in ("psnr", "ssim", "n_gaussians", "iterations")})
+    return metrics
