@@ -1,0 +1,65 @@
+"""Benchmark the geometry stage: train on a scene and print one JSON object.
+
+    python benchmarks/geometry.py --data ../shared/data/bird --downscale 2 --iterations 3000
+
+Keys: iterations, wall_s (the whole stage: loading, training, evaluation), train_s, it_per_s (training
+only), n_gaussians, psnr, ssim (held-out views), plus the resolution, backend, threads and load average.
+Uses the `paper` preset (3DGS defaults) with the given number of iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="scene folder")
+    parser.add_argument("--downscale", type=int, default=1)
+    parser.add_argument("--iterations", type=int, default=3000)
+    parser.add_argument("--backend", default="auto", choices=["auto", "torch", "cpu", "gsplat"])
+    parser.add_argument("--preset", default="paper", choices=["paper", "demo"])
+    parser.add_argument("--out", type=Path, default=None, help="run folder to keep (default: a temporary one)")
+    args = parser.parse_args()
+
+    import torch
+
+    from sadgs.config import preset
+    from sadgs.geometry.stage import run_geometry
+
+    cfg = preset(args.preset)
+    data_cfg = dataclasses.replace(cfg.data, downscale=args.downscale)
+    geometry_cfg = dataclasses.replace(cfg.geometry, iterations=args.iterations, backend=args.backend,
+                                       checkpoint_every=0)
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out or Path(tmp) / "run"
+        start = time.perf_counter()
+        metrics = run_geometry(args.data, out, data_cfg, geometry_cfg, preset_name=args.preset)
+        wall = time.perf_counter() - start
+    result = {
+        "iterations": metrics["iterations"],
+        "wall_s": round(wall, 2),
+        "train_s": metrics["train_seconds"],
+        "it_per_s": metrics["it_per_s"],
+        "n_gaussians": metrics["n_gaussians"],
+        "psnr": metrics["psnr"],
+        "ssim": metrics["ssim"],
+        "resolution": metrics["resolution"],
+        "backend": args.backend,
+        "torch_threads": torch.get_num_threads(),
+        "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+    }
+    json.dump(result, sys.stdout)
+    sys.stdout.write("\n")
+
+
+if __name__ == "__main__":
+    main()
