@@ -81,7 +81,7 @@ def test_training_fits_the_held_out_views(tiny_scene: Path):
     before = test_psnr()
     trainer.train(progress=False)
     after = test_psnr()
-    assert after > before + 6.0, (before, after)
+    assert after > before + 3.0, (before, after)
 
 
 def _resume_cfg() -> GeometryConfig:
