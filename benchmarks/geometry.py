@@ -3,7 +3,8 @@
     python benchmarks/geometry.py --data ../shared/data/bird --downscale 2 --iterations 3000
 
 Keys: iterations, wall_s (the whole stage: loading, training, evaluation), train_s, it_per_s (training
-only), n_gaussians, psnr, ssim (held-out views), plus the resolution, backend, threads and load average.
+only), n_gaussians, psnr, ssim (held-out views), plus cpu_s (process CPU time: on a shared machine the
+steadier figure), the resolution, backend, torch threads and the 1-minute load average before and after.
 Uses the `paper` preset (3DGS defaults) with the given number of iterations.
 """
 
@@ -41,13 +42,14 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "run"
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         metrics = run_geometry(args.data, out, data_cfg, geometry_cfg, preset_name=args.preset)
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     result = {
         "iterations": metrics["iterations"],
         "wall_s": round(wall, 2),
         "train_s": metrics["train_seconds"],
+        "cpu_s": round(cpu, 2),
         "it_per_s": metrics["it_per_s"],
         "n_gaussians": metrics["n_gaussians"],
         "psnr": metrics["psnr"],

@@ -149,3 +149,39 @@ def test_cli_overrides_and_errors(tiny_scene: Path, tmp_path: Path, capsys: pyte
         main(["geometry", str(tiny_scene), "--out", str(tmp_path / "fresh"), "--resume"])
     assert exc.value.code == 2
     assert "no checkpoint to resume from" in capsys.readouterr().err
+
+
+def test_ctrl_c_writes_a_checkpoint_exits_130_and_resumes(tiny_scene: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch):
+    import os
+    import signal
+
+    from sadgs.cli import main
+
+    original = GeometryTrainer.train_step
+
+    def step_then_press_ctrl_c(self: GeometryTrainer):
+        result = original(self)
+        if self.step == 3:
+            os.kill(os.getpid(), signal.SIGINT)  # the handler defers it to the end of the iteration
+        return result
+
+    monkeypatch.setattr(GeometryTrainer, "train_step", step_then_press_ctrl_c)
+    out = tmp_path / "ctrl_c"
+    args = ["geometry", str(tiny_scene), "--out", str(out), "--geometry.iterations", "6", "--geometry.backend", "torch",
+            "--data.test-every", "5"]
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 130
+    assert RunFolder(out).stage_status("geometry") == "interrupted"
+    assert torch.load(out / "geometry" / "checkpoint.pt", weights_only=True)["step"] == 3
+
+    with pytest.raises(SystemExit) as exc:
+        main(args)  # without --resume: refuses to overwrite the unfinished run
+    assert exc.value.code == 2
+
+    monkeypatch.setattr(GeometryTrainer, "train_step", original)
+    with pytest.raises(SystemExit) as exc:
+        main(args + ["--resume"])
+    assert exc.value.code == 0
+    assert RunFolder(out).is_complete("geometry")
