@@ -205,14 +205,23 @@ def paper_preset() -> PipelineConfig:
 def demo_preset() -> PipelineConfig:
     """Small and fast, for the embedded 160×120 demo scene on a laptop CPU."""
     cfg = PipelineConfig()
+    # Geometry, tuned on `sadgs synth` (160x120, 60 views): 800 iterations with densification from 100 to 500
+    # and at most 10k Gaussians reach ~29 dB test PSNR in ~60 s of single-core CPU time (cpu backend); the
+    # old 1500 iterations / uncapped growth (29k Gaussians) gave 32 dB for 2.5x the time. No opacity reset:
+    # a run this short has no time to recover from one.
     cfg.geometry = dataclasses.replace(
         cfg.geometry,
-        iterations=1500,
+        iterations=800,
         sh_degree=1,
-        sh_degree_interval=500,
-        checkpoint_every=500,
+        sh_degree_interval=250,
+        checkpoint_every=400,
         densify=dataclasses.replace(
-            cfg.geometry.densify, refine_start_iter=200, refine_stop_iter=1000, refine_every=100, reset_every=100_000
+            cfg.geometry.densify,
+            refine_start_iter=100,
+            refine_stop_iter=500,
+            refine_every=100,
+            reset_every=100_000,
+            max_gaussians=10_000,
         ),
     )
     cfg.semantic = dataclasses.replace(
