@@ -55,7 +55,7 @@ def main() -> None:
         "psnr": metrics["psnr"],
         "ssim": metrics["ssim"],
         "resolution": metrics["resolution"],
-        "backend": args.backend,
+        "backend": metrics["backend"],
         "torch_threads": torch.get_num_threads(),
         "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }

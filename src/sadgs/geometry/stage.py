@@ -89,7 +89,7 @@ def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfi
             "iterations": trainer.step,
             "train_seconds": round(trainer.train_seconds, 3),
             "it_per_s": round(trainer.step / trainer.train_seconds, 3) if trainer.train_seconds > 0 else None,
-            "backend": cfg.backend,
+            "backend": trainer.backend_used,
             "resolution": [scene.cameras[0].width, scene.cameras[0].height],
             "views": evaluation["views"],
         }

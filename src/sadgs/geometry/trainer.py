@@ -106,6 +106,8 @@ class GeometryTrainer:
         self.strategy.check_sanity(self.params, self.optimizers)
         self.strategy_state: dict[str, Any] = self.strategy.initialize_state(scene_scale=self.extent)
         self.step = 0
+        self.backend_used = cfg.backend
+        """The rasterizer backend that ran ('auto' resolved), for the metrics."""
         self.history: list[dict[str, float]] = []
         self.train_seconds = 0.0
         self._window: list[tuple[float, float]] = []
@@ -171,6 +173,7 @@ class GeometryTrainer:
         out = self.render(self.viewmats[i : i + 1], self.Ks[i : i + 1], cam.width, cam.height,
                           active_sh_degree(cfg, step), self.background(step))
         meta = out.meta
+        self.backend_used = str(meta.get("backend", cfg.backend))
         self.strategy.step_pre_backward(self.params, self.optimizers, self.strategy_state, step, meta)
         image = out.colors[0]
         l1 = torch.abs(image - target).mean()
