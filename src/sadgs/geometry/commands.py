@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
@@ -15,7 +16,7 @@ class GeometryCommand:
     """Train 3D Gaussian Splatting on a scene's photos into RUN/geometry (point_cloud.ply, checkpoint.pt,
     metrics.json, renders/, training_curve.png)."""
 
-    scene: tyro.conf.Positional[Path]
+    scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="DATA")]]
     """Scene folder (COLMAP, LLFF or transforms.json)."""
     out: Path = Path("run")
     """Run folder to write."""
