@@ -1,0 +1,230 @@
+"""Geo-Semantic Feedback Loop (paper §GSFL, Algorithm 1): consistency score, three gates, anchor EMA.
+
+Everything here works on the foreground pixels Ω of one training view, flattened to P rows:
+`projected` (P, D) = φ(F) at those pixels, `labels` (P,) = the tracker's class at each pixel as an index
+into the anchor table (K, D). Background pixels never enter: GSFL only relabels foreground pixels, and
+only to another anchor, never to background.
+
+Depth gradient (the geometric term's |∇D|): `torch.gradient` on the rendered expected depth with unit
+pixel spacing, i.e. central differences (D[i+1] − D[i−1]) / 2 inside the image and one-sided first
+differences (D[1] − D[0], D[-1] − D[-2]) on the border rows/columns; |∇D| = sqrt(dx² + dy²) in scene
+units per pixel (an image one pixel wide or high has a zero derivative along that axis). The depth is
+the rasterizer's Σw·z/Σw, so it is in the scene's own units: λ = 0.1 is the paper's value for its
+COLMAP-scale scenes, where a depth edge between objects is a step of order 0.1–1 unit per pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from sadgs.config import GSFLConfig
+
+
+# ---- schedule ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GSFLSchedule:
+    """When GSFL is active and the τ_conf ramp, in semantic iterations (0-based step numbers).
+
+    Steps 0 .. warmup−1 are the warm-up (M' = M_2D); from step `warmup` on GSFL refines. τ_conf equals
+    `tau_start` at step `warmup`, rises linearly to `tau_end` at step `warmup + ramp`, then stays.
+    """
+
+    warmup: int
+    ramp: int
+    tau_start: float
+    tau_end: float
+
+    @classmethod
+    def from_config(cls, cfg: GSFLConfig, iterations: int) -> "GSFLSchedule":
+        """Scale the paper's 5000/20000 warm-up and 10000/20000 ramp to this run's iteration count."""
+        return cls(
+            warmup=int(round(cfg.warmup_fraction * iterations)),
+            ramp=int(round(cfg.ramp_fraction * iterations)),
+            tau_start=cfg.tau_conf_start,
+            tau_end=cfg.tau_conf_end,
+        )
+
+    def active(self, step: int) -> bool:
+        return step >= self.warmup
+
+    def tau_conf(self, step: int) -> float:
+        if self.ramp <= 0:
+            return self.tau_end if step >= self.warmup else self.tau_start
+        progress = min(max((step - self.warmup) / self.ramp, 0.0), 1.0)
+        return self.tau_start + (self.tau_end - self.tau_start) * progress
+
+
+# ---- consistency score ------------------------------------------------------------------------------
+def depth_gradient_magnitude(depth: torch.Tensor) -> torch.Tensor:
+    """|∇D| of an H×W depth map (stencil and border rule in the module docstring)."""
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be H×W, got shape {tuple(depth.shape)}")
+    dy = torch.gradient(depth, dim=0)[0] if depth.shape[0] > 1 else torch.zeros_like(depth)
+    dx = torch.gradient(depth, dim=1)[0] if depth.shape[1] > 1 else torch.zeros_like(depth)
+    return torch.sqrt(dx * dx + dy * dy)
+
+
+def anchor_similarity(projected: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    """(P, K) cosine similarity between each pixel's φ(F) and every anchor."""
+    return F.normalize(projected, dim=-1, eps=1e-8) @ F.normalize(anchors, dim=-1, eps=1e-8).T
+
+
+def consistency_score(
+    similarity: torch.Tensor, labels: torch.Tensor, depth_gradient: torch.Tensor, depth_lambda: float
+) -> torch.Tensor:
+    """C = (1 + cos(φ(F), a_M2D)) / 2 · exp(−λ |∇D|), per foreground pixel (P,)."""
+    own = similarity.gather(1, labels.long().unsqueeze(1)).squeeze(1)
+    return 0.5 * (1.0 + own) * torch.exp(-depth_lambda * depth_gradient)
+
+
+# ---- three gates ------------------------------------------------------------------------------------
+@dataclass
+class Refinement:
+    """The outcome of Algorithm 1 on one view's foreground pixels."""
+
+    labels: torch.Tensor
+    """(P,) refined label M' (anchor indices)."""
+    candidates: torch.Tensor
+    """(P,) bool: passed Gate 1 (or every pixel when Gate 1 is off)."""
+    accepted: torch.Tensor
+    """(P,) bool: passed all enabled gates (M'(u,v) ← k*)."""
+    changed: torch.Tensor
+    """(P,) bool: accepted and k* differs from the tracker's label: the relabelled pixels."""
+
+    @property
+    def update_rate(self) -> float:
+        """Fraction of the foreground pixels whose label changed."""
+        n = self.changed.numel()
+        return float(self.changed.sum()) / n if n else 0.0
+
+
+def refine_labels(
+    similarity: torch.Tensor,
+    labels: torch.Tensor,
+    consistency: torch.Tensor,
+    *,
+    tau_conf: float,
+    tau_acc: float,
+    margin: float,
+    gate1: bool = True,
+    gate2: bool = True,
+    gate3: bool = True,
+) -> Refinement:
+    """Algorithm 1, vectorised: M' starts as the tracker's labels; a pixel takes k* = argmax_k s_k when
+    (Gate 1) C < τ_conf, (Gate 2) s_k* ≥ τ_acc and (Gate 3) s_k* − s_(2) ≥ δ. A disabled gate passes
+    every pixel. With a single anchor there is no runner-up, so Gate 3 passes (s_(2) = −∞)."""
+    labels = labels.long()
+    n_pixels, n_anchors = similarity.shape
+    if n_anchors >= 2:
+        top2 = similarity.topk(2, dim=1)
+        best, second = top2.values[:, 0], top2.values[:, 1]
+        k_star = top2.indices[:, 0]
+    else:
+        best = similarity[:, 0]
+        second = torch.full_like(best, float("-inf"))
+        k_star = torch.zeros(n_pixels, dtype=torch.long, device=similarity.device)
+    everyone = torch.ones(n_pixels, dtype=torch.bool, device=similarity.device)
+    candidates = consistency < tau_conf if gate1 else everyone
+    accepted = candidates
+    if gate2:
+        accepted = accepted & (best >= tau_acc)
+    if gate3:
+        accepted = accepted & (best - second >= margin)
+    refined = torch.where(accepted, k_star, labels)
+    return Refinement(labels=refined, candidates=candidates, accepted=accepted, changed=accepted & (k_star != labels))
+
+
+# ---- anchor EMA -------------------------------------------------------------------------------------
+class AnchorEMA:
+    """Tracked-mask-guided anchor update: a_k ← norm(m·a_k + (1−m)·norm(mean φ(F) over P_k)).
+
+    P_k is the set of pixels that the *tracker's* mask M_2D (not the refined M') gives to k, taken over
+    every view rendered since the previous update (Δ_anc views with one view per iteration): the sums
+    are accumulated per iteration and cleared by `apply`. This uses the features the loop computes
+    anyway (no extra renders) and averages over Δ_anc viewpoints rather than a fixed sample. An anchor
+    whose track had no pixel in those views keeps its value. No gradient flows (inputs are detached).
+    """
+
+    def __init__(self, n_anchors: int, dim: int) -> None:
+        self.sums = torch.zeros(n_anchors, dim, dtype=torch.float64)
+        self.counts = torch.zeros(n_anchors, dtype=torch.int64)
+
+    @torch.no_grad()
+    def accumulate(self, projected: torch.Tensor, labels: torch.Tensor) -> None:
+        labels = labels.long().cpu()
+        self.sums.index_add_(0, labels, projected.detach().to(device="cpu", dtype=torch.float64))
+        self.counts += torch.bincount(labels, minlength=self.counts.numel())
+
+    @torch.no_grad()
+    def apply(self, anchors: torch.Tensor, momentum: float) -> torch.Tensor:
+        """The updated (K, D) anchors (same dtype/device as `anchors`); clears the accumulators."""
+        seen = self.counts > 0
+        updated = anchors.detach().clone()
+        if bool(seen.any()):
+            mean = F.normalize(self.sums[seen] / self.counts[seen].unsqueeze(1).to(torch.float64), dim=-1)
+            old = anchors.detach()[seen.to(anchors.device)].to(torch.float64).cpu()
+            new = F.normalize(momentum * old + (1.0 - momentum) * mean, dim=-1)
+            updated[seen.to(anchors.device)] = new.to(dtype=anchors.dtype, device=anchors.device)
+        self.sums.zero_()
+        self.counts.zero_()
+        return updated
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"sums": self.sums.clone(), "counts": self.counts.clone()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.sums = state["sums"].clone().to(torch.float64)
+        self.counts = state["counts"].clone().to(torch.int64)
+
+
+# ---- one GSFL call ----------------------------------------------------------------------------------
+@dataclass
+class GSFLResult:
+    """What one training view's GSFL call returns: the mask the loss uses and the diagnostics."""
+
+    labels: torch.Tensor
+    """(P,) M' (equal to the tracker's labels during warm-up)."""
+    mean_consistency: float
+    update_rate: float
+    tau_conf: float
+    active: bool
+    refinement: Refinement | None
+
+
+@torch.no_grad()
+def gsfl_step(
+    projected: torch.Tensor,
+    labels: torch.Tensor,
+    depth_gradient: torch.Tensor,
+    anchors: torch.Tensor,
+    cfg: GSFLConfig,
+    schedule: GSFLSchedule,
+    step: int,
+) -> GSFLResult:
+    """Score the view's foreground pixels and, once active, refine their labels with the enabled gates.
+
+    The consistency score is computed in warm-up too, so the convergence figure shows its trend before
+    activation; each call starts again from the tracker's labels (no relabelling is carried over).
+    """
+    tau = schedule.tau_conf(step)
+    if labels.numel() == 0:
+        return GSFLResult(labels, float("nan"), 0.0, tau, schedule.active(step), None)
+    similarity = anchor_similarity(projected.detach(), anchors)
+    score = consistency_score(similarity, labels, depth_gradient, cfg.depth_lambda)
+    if not schedule.active(step):
+        return GSFLResult(labels, float(score.mean()), 0.0, tau, False, None)
+    refinement = refine_labels(
+        similarity,
+        labels,
+        score,
+        tau_conf=tau,
+        tau_acc=cfg.tau_acc,
+        margin=cfg.margin,
+        gate1=cfg.gate1,
+        gate2=cfg.gate2,
+        gate3=cfg.gate3,
+    )
+    return GSFLResult(refinement.labels, float(score.mean()), refinement.update_rate, tau, True, refinement)
