@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
+    "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""

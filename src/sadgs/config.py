@@ -134,6 +134,8 @@ class SemanticConfig:
     """`anchor`: consensus anchors (SAD). `per-view`: each view's own description embedding (baseline)."""
     lr_features: float = 2.5e-3
     lr_head: float = 1e-3
+    init_feature_std: float = 0.1
+    """f_i start as N(0, std²): small and random, so φ starts near its bias and views are not all equal."""
     gsfl: GSFLConfig = field(default_factory=GSFLConfig)
     checkpoint_every: int = 5000
     backend: Backend = "auto"

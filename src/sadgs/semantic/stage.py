@@ -1,0 +1,425 @@
+"""The semantic stage: per-Gaussian features f_i and the head φ, trained against the anchors with L_sad,
+with GSFL refining the tracker's labels (paper §SAD, §GSFL, Eq. L_total = L_sad(M')).
+
+Geometry is frozen (`RUN/geometry/point_cloud.ply`). Each iteration renders one training view's feature
+map F and expected depth D with `sadgs.render.rasterize`, applies φ at the foreground pixels Ω only (the
+only pixels the loss and GSFL read), lets GSFL turn the tracker's mask M_2D into M', and steps Adam on
+{f_i} and φ. Anchors change only through the tracked-mask EMA (no gradient).
+
+Targets: `anchor` (SAD) uses the consensus anchor a_k of the pixel's label; `per-view` (baseline) uses
+the embedding of that view's own description of k (nearest described view in trajectory order when the
+view has none, see `supervision.per_view_texts`), encoded with the anchors' encoder; GSFL is off there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sadgs.config import PipelineConfig, SemanticConfig, from_dict, to_dict
+from sadgs.errors import SadgsError, input_error
+from sadgs.io import atomic_path, write_json, write_text
+from sadgs.runs import RunFolder
+from sadgs.scene.types import Camera
+from sadgs.semantic.gsfl import AnchorEMA, GSFLSchedule, depth_gradient_magnitude, gsfl_step
+from sadgs.semantic.head import ProjectionHead, save_head
+from sadgs.semantic.loss import sad_loss
+from sadgs.semantic.supervision import BACKGROUND, build_label_maps, per_view_texts, read_masks
+from sadgs.semantic.truth import GroundTruth, TruthReport, count_truth
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class TrainingView:
+    """One training camera, with everything an iteration needs precomputed."""
+
+    camera: Camera
+    position: int
+    """Index in the scene's camera list (trajectory order), for per-view targets."""
+    viewmat: torch.Tensor
+    K: torch.Tensor
+    foreground: torch.Tensor
+    """(P,) flat pixel indices of Ω (row-major)."""
+    labels: torch.Tensor
+    """(P,) the tracker's label at those pixels, as anchor indices."""
+    true_ids: np.ndarray | None
+    """(P,) ground-truth instance ids at those pixels, when the scene has ground truth."""
+
+
+def pick_device(backend: str) -> torch.device:
+    if backend in ("auto", "gsplat") and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+class SemanticTrainer:
+    """Loads a run's geometry and priors and trains (or resumes) its semantic field."""
+
+    def __init__(self, run: RunFolder, cfg: PipelineConfig) -> None:
+        from sadgs.gaussians.ply import load_ply
+        from sadgs.priors.anchors import load_anchors
+        from sadgs.render import camera_tensors
+        from sadgs.scene import load_scene
+
+        self.run = run
+        self.cfg = cfg
+        self.scfg: SemanticConfig = cfg.semantic
+        run.require_complete("geometry", f"run `sadgs geometry DATA --out {run.root}` first")
+        run.require_complete("priors", f"run `sadgs priors {run.root}` first")
+        priors = run.root / "priors"
+        self.device = pick_device(self.scfg.backend)
+        self.scene = load_scene(run.data_path(), cfg.data)
+        train = self.scene.train_cameras
+        if not train:
+            raise SadgsError(f"{run.data_path()}: the scene has no training views")
+        self.gaussians = load_ply(run.root / "geometry" / "point_cloud.ply").to(self.device)
+        self.anchor_set = load_anchors(priors)
+        maps = build_label_maps(
+            read_masks(priors / "masks", train), [int(i) for i in self.anchor_set.ids], priors / "anchors.json"
+        )
+        self.track_ids = maps.track_ids
+        self.label_maps = maps
+        vectors = np.asarray(self.anchor_set.vectors, dtype=np.float32)[maps.anchor_rows]
+        self.initial_anchors = torch.from_numpy(vectors).to(self.device)
+        self.anchor_dim = int(vectors.shape[1])
+
+        self.truth = GroundTruth.find(run.data_path(), train)
+        instance_of = self.truth.instances_of(self.track_ids) if self.truth else None
+        self.instance_of_label = instance_of
+        positions = {c.name: i for i, c in enumerate(self.scene.cameras)}
+        viewmats, Ks = camera_tensors(train, self.device)
+        self.views: list[TrainingView] = []
+        for i, camera in enumerate(train):
+            flat = maps.labels[camera.name].reshape(-1)
+            fg = np.flatnonzero(flat != BACKGROUND)
+            true_ids = self.truth.ids[camera.name].reshape(-1)[fg] if self.truth else None
+            self.views.append(
+                TrainingView(
+                    camera,
+                    positions[camera.name],
+                    viewmats[i : i + 1],
+                    Ks[i : i + 1],
+                    torch.from_numpy(fg).to(self.device),
+                    torch.from_numpy(flat[fg]).to(self.device),
+                    true_ids,
+                )
+            )
+        g = self.gaussians
+        # geometry is frozen: activate it once, without gradients
+        self.means = g.means.detach()
+        self.quats = g.quats.detach()
+        self.scales = g.scales.detach()
+        self.opacities = g.opacities.detach()
+        self.per_view_targets = self._per_view_targets() if self.scfg.targets == "per-view" else None
+        self.gsfl_on = self.scfg.gsfl.enabled and self.scfg.targets == "anchor"
+        self.schedule = GSFLSchedule.from_config(self.scfg.gsfl, self.scfg.iterations)
+
+    # ---- targets ------------------------------------------------------------------------------------
+    def _per_view_targets(self) -> torch.Tensor:
+        """(V_train, K, D): each training view's own description embedding of each kept track."""
+        from sadgs.priors.formats import read_descriptions
+        from sadgs.priors.text_encoders import get_text_encoder
+
+        path = self.run.root / "priors" / "descriptions.json"
+        texts = per_view_texts(read_descriptions(path), self.track_ids, self.scene.cameras, path)
+        encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
+        encoder = get_text_encoder(encoder_cfg, self.run.root / "priors" / "text_cache")
+        if encoder.dim != self.anchor_dim:
+            raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
+        unique = sorted({t for per_view in texts for ts in per_view for t in ts})
+        vectors = dict(zip(unique, encoder.encode(unique)))
+        table = np.zeros((len(self.views), len(self.track_ids), self.anchor_dim), np.float32)
+        for v, view in enumerate(self.views):
+            for k, ts in enumerate(texts[view.position]):
+                mean = np.mean([vectors[t] for t in ts], axis=0)
+                table[v, k] = mean / max(float(np.linalg.norm(mean)), 1e-12)
+        return torch.from_numpy(table).to(self.device)
+
+    # ---- one view -----------------------------------------------------------------------------------
+    def render(self, view: TrainingView, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rendered features at Ω (P, d) and the full H×W expected depth (no gradient)."""
+        from sadgs.render import rasterize
+
+        camera = view.camera
+        out = rasterize(
+            self.means,
+            self.quats,
+            self.scales,
+            self.opacities,
+            features,
+            view.viewmat,
+            view.K,
+            camera.width,
+            camera.height,
+            backgrounds=torch.zeros(1, features.shape[1], device=self.device),
+            backend=self.scfg.backend,
+        )
+        rendered = out.colors[0].reshape(-1, features.shape[1])[view.foreground]
+        depth = torch.nan_to_num(out.depth[0, ..., 0].detach(), nan=0.0, posinf=0.0, neginf=0.0)
+        return rendered, depth
+
+    def _gsfl(self, view: TrainingView, projected: torch.Tensor, depth: torch.Tensor, anchors: torch.Tensor, step: int):
+        gradient = depth_gradient_magnitude(depth).reshape(-1)[view.foreground]
+        return gsfl_step(projected, view.labels, gradient, anchors, self.scfg.gsfl, self.schedule, step)
+
+    # ---- training -----------------------------------------------------------------------------------
+    def train(self, resume: bool = False) -> dict[str, Any]:
+        from tqdm import tqdm
+
+        scfg = self.scfg
+        out_dir = self.run.stage_dir("semantic")
+        checkpoint_path = out_dir / "checkpoint.pt"
+        state = TrainingState.fresh(self, scfg) if not resume else TrainingState.load(self, checkpoint_path)
+        bar = tqdm(total=scfg.iterations, initial=state.step, desc="semantic", dynamic_ncols=True, mininterval=0.5)
+        started = time.perf_counter()
+        try:
+            while state.step < scfg.iterations:
+                self._iteration(state)
+                state.step += 1
+                last = state.loss_rows[-1]
+                postfix = {"loss": f"{last[2]:.4f}"}
+                if state.gsfl_rows:
+                    postfix.update(C=f"{state.gsfl_rows[-1][4]:.3f}", upd=f"{state.gsfl_rows[-1][5]:.4f}")
+                bar.set_postfix(postfix, refresh=False)
+                bar.update(1)
+                if scfg.checkpoint_every and state.step % scfg.checkpoint_every == 0 and state.step < scfg.iterations:
+                    state.train_seconds += time.perf_counter() - started
+                    started = time.perf_counter()
+                    state.save(checkpoint_path)
+        except KeyboardInterrupt:
+            state.train_seconds += time.perf_counter() - started
+            bar.close()
+            state.save(checkpoint_path)
+            raise
+        bar.close()
+        state.train_seconds += time.perf_counter() - started
+        state.save(checkpoint_path)
+        return self._finish(state, out_dir)
+
+    def _iteration(self, state: "TrainingState") -> None:
+        view_index = state.next_view()
+        view = self.views[view_index]
+        rendered, depth = self.render(view, state.features)
+        projected = state.head(rendered)
+        labels = view.labels
+        if self.gsfl_on:
+            result = self._gsfl(view, projected, depth, state.anchors, state.step)
+            labels = result.labels
+            fixed = broken = ""
+            if self.instance_of_label is not None and result.refinement is not None:
+                counts = count_truth(
+                    view.labels.cpu().numpy(), labels.cpu().numpy(), view.true_ids, self.instance_of_label
+                )
+                fixed, broken = counts.fixed, counts.broken
+            state.gsfl_rows.append(
+                (state.step, view_index, int(result.active), result.tau_conf, result.mean_consistency, result.update_rate, fixed, broken)
+            )
+            if result.active and self.scfg.gsfl.anchor_ema:
+                state.ema.accumulate(projected.detach(), view.labels)  # the tracked mask, not M'
+        if self.per_view_targets is not None:
+            targets = self.per_view_targets[view_index][labels]
+        else:
+            targets = state.anchors[labels]
+        loss = sad_loss(projected, targets)
+        state.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        state.optimizer.step()
+        state.loss_rows.append((state.step, view_index, float(loss.detach())))
+        steps_active = state.step + 1 - self.schedule.warmup
+        if (
+            self.gsfl_on
+            and self.scfg.gsfl.anchor_ema
+            and steps_active > 0
+            and steps_active % self.scfg.gsfl.anchor_every == 0
+        ):
+            state.anchors = state.ema.apply(state.anchors, self.scfg.gsfl.anchor_momentum)
+
+    # ---- outputs ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def final_truth_pass(self, state: "TrainingState") -> TruthReport | None:
+        """GSFL's refinement of every training view with the final field and the final τ_conf, vs GT."""
+        if self.instance_of_label is None or not self.gsfl_on or not self.schedule.active(self.scfg.iterations - 1):
+            return None
+        report = TruthReport()
+        for view in self.views:
+            rendered, depth = self.render(view, state.features)
+            result = self._gsfl(view, state.head(rendered), depth, state.anchors, self.scfg.iterations - 1)
+            report.frames[view.camera.name] = count_truth(
+                view.labels.cpu().numpy(), result.labels.cpu().numpy(), view.true_ids, self.instance_of_label
+            )
+        return report
+
+    def _finish(self, state: "TrainingState", out_dir: Path) -> dict[str, Any]:
+        from sadgs.gaussians.ply import save_ply
+
+        from sadgs.semantic.plots import plot_gsfl, plot_loss
+
+        outputs: list[Path] = []
+        g = dataclasses.replace(self.gaussians.to("cpu"), features=state.features.detach().cpu())
+        save_ply(out_dir / "point_cloud.ply", g)
+        save_head(state.head, out_dir, encoder=self.anchor_set.encoder)
+        outputs += [out_dir / "point_cloud.ply", out_dir / "head.safetensors", out_dir / "head.json"]
+        write_text(out_dir / "loss.csv", "step,view,loss\n" + "".join(f"{s},{v},{l:.6f}\n" for s, v, l in state.loss_rows))
+        plot_loss(out_dir / "loss.png", [r[0] for r in state.loss_rows], [r[2] for r in state.loss_rows])
+        outputs += [out_dir / "loss.csv", out_dir / "loss.png"]
+        n = len(state.loss_rows)
+        tail = [r[2] for r in state.loss_rows[-max(1, n // 10) :]]
+        head_ = [r[2] for r in state.loss_rows[: max(1, n // 10)]]
+        metrics: dict[str, Any] = {
+            "iterations": self.scfg.iterations,
+            "targets": self.scfg.targets,
+            "gsfl": self.gsfl_on,
+            "tracks": self.track_ids,
+            "unanchored_mask_ids": self.label_maps.unanchored_ids,
+            "ignored_anchor_ids": self.label_maps.unused_ids,
+            "loss_first_tenth": float(np.mean(head_)) if n else None,
+            "loss_last_tenth": float(np.mean(tail)) if n else None,
+            "train_seconds": round(state.train_seconds, 3),
+            "ms_per_iteration": round(1000 * state.train_seconds / max(n, 1), 3),
+            "anchor_drift_min_cos": float(
+                torch.nn.functional.cosine_similarity(state.anchors, self.initial_anchors, dim=-1).min()
+            ),
+        }
+        if self.gsfl_on:
+            rows = state.gsfl_rows
+            header = "step,view,active,tau_conf,mean_consistency,update_rate,fixed,broken\n"
+            write_text(
+                out_dir / "gsfl.csv",
+                header + "".join(f"{s},{v},{a},{t:.5f},{c:.6f},{u:.6f},{fx},{br}\n" for s, v, a, t, c, u, fx, br in rows),
+            )
+            plot_gsfl(out_dir / "gsfl.png", rows, self.schedule.warmup)
+            outputs += [out_dir / "gsfl.csv", out_dir / "gsfl.png"]
+            active = [r for r in rows if r[2]]
+            last = active[-max(1, len(active) // 10) :] if active else []
+            metrics["gsfl_warmup"] = self.schedule.warmup
+            metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r[4] for r in last])) if last else None
+            metrics["gsfl_final_update_rate"] = float(np.mean([r[5] for r in last])) if last else None
+            metrics["gsfl_mean_update_rate"] = float(np.mean([r[5] for r in active])) if active else None
+            report = self.final_truth_pass(state)
+            if report is not None:
+                write_json(out_dir / "gsfl_truth.json", report.as_dict())
+                write_text(out_dir / "gsfl_truth.csv", report.csv())
+                outputs += [out_dir / "gsfl_truth.json", out_dir / "gsfl_truth.csv"]
+                metrics["gsfl_truth"] = report.total().as_dict()
+        write_json(out_dir / "metrics.json", metrics)
+        outputs.append(out_dir / "metrics.json")
+        metrics["outputs"] = outputs
+        return metrics
+
+
+class TrainingState:
+    """Everything that changes while training, and its checkpoint (features, φ, Adam, anchors, EMA sums,
+    step, view order and RNG, the logged rows), so that `--resume` continues exactly."""
+
+    def __init__(self, trainer: SemanticTrainer, scfg: SemanticConfig) -> None:
+        self.trainer = trainer
+        self.scfg = scfg
+        n = len(trainer.gaussians)
+        generator = torch.Generator().manual_seed(scfg.seed)
+        torch.manual_seed(scfg.seed)
+        self.features = torch.nn.Parameter(
+            (torch.randn(n, scfg.feature_dim, generator=generator) * scfg.init_feature_std).to(trainer.device)
+        )
+        self.head = ProjectionHead(scfg.feature_dim, scfg.hidden_dim, trainer.anchor_dim).to(trainer.device)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": [self.features], "lr": scfg.lr_features, "name": "features"},
+                {"params": list(self.head.parameters()), "lr": scfg.lr_head, "name": "head"},
+            ]
+        )
+        self.anchors = trainer.initial_anchors.clone()
+        self.ema = AnchorEMA(len(trainer.track_ids), trainer.anchor_dim)
+        self.rng = np.random.default_rng(scfg.seed)
+        self.order: list[int] = []
+        self.step = 0
+        self.loss_rows: list[tuple] = []
+        self.gsfl_rows: list[tuple] = []
+        self.train_seconds = 0.0
+
+    @classmethod
+    def fresh(cls, trainer: SemanticTrainer, scfg: SemanticConfig) -> "TrainingState":
+        return cls(trainer, scfg)
+
+    def next_view(self) -> int:
+        """One view per iteration, each epoch a fresh random permutation of the training views."""
+        if not self.order:
+            self.order = [int(i) for i in self.rng.permutation(len(self.trainer.views))]
+        return self.order.pop()
+
+    def save(self, path: Path) -> None:
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "semantic": to_dict(self.scfg),
+            "track_ids": self.trainer.track_ids,
+            "n_gaussians": len(self.trainer.gaussians),
+            "step": self.step,
+            "features": self.features.detach().cpu(),
+            "head": {k: v.cpu() for k, v in self.head.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "anchors": self.anchors.cpu(),
+            "ema": self.ema.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "order": list(self.order),
+            "loss_rows": self.loss_rows,
+            "gsfl_rows": self.gsfl_rows,
+            "train_seconds": self.train_seconds,
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+
+    @classmethod
+    def load(cls, trainer: SemanticTrainer, path: Path) -> "TrainingState":
+        if not path.is_file():
+            raise input_error(path, "no checkpoint to resume from", "run without --resume to start afresh")
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # torch raises many types for a damaged file
+            raise input_error(path, f"corrupt checkpoint ({type(exc).__name__})", "delete it and rerun without --resume") from None
+        if not isinstance(data, dict) or data.get("version") != CHECKPOINT_VERSION:
+            raise input_error(path, "not a semantic checkpoint of this version", "delete it and rerun without --resume")
+        saved = from_dict(SemanticConfig, data["semantic"])
+        if data["n_gaussians"] != len(trainer.gaussians) or data["track_ids"] != trainer.track_ids:
+            raise input_error(path, "checkpoint was made from other geometry or priors", "rerun without --resume")
+        if saved != trainer.scfg:
+            raise input_error(path, "checkpoint was made with other semantic settings", "resume with the same options, or rerun without --resume")
+        state = cls(trainer, saved)
+        with torch.no_grad():
+            state.features.copy_(data["features"].to(trainer.device))
+        state.head.load_state_dict(data["head"])
+        state.optimizer.load_state_dict(data["optimizer"])
+        state.anchors = data["anchors"].to(trainer.device)
+        state.ema.load_state_dict(data["ema"])
+        state.rng.bit_generator.state = data["rng"]
+        torch.set_rng_state(data["torch_rng"])
+        state.order = list(data["order"])
+        state.step = int(data["step"])
+        state.loss_rows = [tuple(r) for r in data["loss_rows"]]
+        state.gsfl_rows = [tuple(r) for r in data["gsfl_rows"]]
+        state.train_seconds = float(data["train_seconds"])
+        return state
+
+
+def run_semantic(run_dir: Path, semantic: SemanticConfig, resume: bool = False) -> dict[str, Any]:
+    """`sadgs semantic RUN`: train the run's semantic field with these settings and record the stage."""
+    if semantic.iterations <= 0:
+        raise SadgsError(f"--semantic.iterations must be positive, got {semantic.iterations}")
+    run = RunFolder(run_dir)
+    if not run.root.is_dir():
+        raise input_error(run.root, "run folder not found", "create it with `sadgs geometry DATA --out RUN`")
+    cfg = dataclasses.replace(run.load_config(), semantic=semantic)
+    trainer = SemanticTrainer(run, cfg)
+    with run.stage("semantic") as record:
+        run.save_config(cfg)
+        metrics = trainer.train(resume=resume)
+        for path in metrics.pop("outputs"):
+            record.output(path)
+        record.metrics.update({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
+    return metrics

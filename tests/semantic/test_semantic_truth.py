@@ -1,0 +1,26 @@
+"""Fixed/broken pixel accounting of GSFL against ground truth."""
+
+import numpy as np
+
+from sadgs.semantic.truth import TruthReport, count_truth, read_track_instances
+
+
+def test_fixed_and_broken_counts():
+    instance_of_label = np.array([10, 20, 30])  # anchor index → GT instance
+    tracker = np.array([0, 0, 1, 1, 2, 0])
+    refined = np.array([1, 0, 1, 0, 2, 2])
+    truth = np.array([20, 10, 20, 20, 0, 30])
+    c = count_truth(tracker, refined, truth, instance_of_label)
+    # right: p1, p2, p3 ; wrong: p0, p4 (GT background), p5
+    assert (c.right, c.wrong, c.wrong_on_background) == (3, 3, 1)
+    assert c.fixed == 2  # p0 → 20, p5 → 30
+    assert c.broken == 1  # p3 20 → 10
+    report = TruthReport({"a": c, "b": c})
+    total = report.as_dict()["total"]
+    assert total["fixed"] == 4 and total["fixed_fraction"] == 4 / 6 and total["broken_fraction"] == 2 / 6
+    assert report.csv().splitlines()[-1] == "total,6,6,2,4,2"
+
+
+def test_track_instances_from_a_mapping(tmp_path):
+    (tmp_path / "tracks.json").write_text('{"3": {"name": "mug", "instance": 7}, "4": 8}')
+    assert read_track_instances(tmp_path / "tracks.json") == {3: 7, 4: 8}
