@@ -17,7 +17,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -170,19 +170,29 @@ class SemanticTrainer:
         return gsfl_step(projected, view.labels, gradient, anchors, self.scfg.gsfl, self.schedule, step)
 
     # ---- training -----------------------------------------------------------------------------------
-    def train(self, resume: bool = False) -> dict[str, Any]:
+    def train(
+        self, checkpoint: dict[str, Any] | None = None, on_step: Callable[[int], None] | None = None, progress: bool = True
+    ) -> dict[str, Any]:
+        """Train from scratch, or from a checkpoint's contents; `on_step(step)` runs after each iteration
+        (a KeyboardInterrupt raised there behaves like Ctrl-C: checkpoint, then propagate)."""
         from tqdm import tqdm
 
         scfg = self.scfg
         out_dir = self.run.stage_dir("semantic")
         checkpoint_path = out_dir / "checkpoint.pt"
-        state = TrainingState.fresh(self, scfg) if not resume else TrainingState.load(self, checkpoint_path)
-        bar = tqdm(total=scfg.iterations, initial=state.step, desc="semantic", dynamic_ncols=True, mininterval=0.5)
+        state = TrainingState(self, scfg)
+        if checkpoint is not None:
+            state.restore(checkpoint, checkpoint_path)
+        bar = tqdm(
+            total=scfg.iterations, initial=state.step, desc="semantic", dynamic_ncols=True, mininterval=0.5, disable=not progress
+        )
         started = time.perf_counter()
         try:
             while state.step < scfg.iterations:
                 self._iteration(state)
                 state.step += 1
+                if on_step is not None:
+                    on_step(state.step)
                 last = state.loss_rows[-1]
                 postfix = {"loss": f"{last[2]:.4f}"}
                 if state.gsfl_rows:
@@ -343,10 +353,6 @@ class TrainingState:
         self.gsfl_rows: list[tuple] = []
         self.train_seconds = 0.0
 
-    @classmethod
-    def fresh(cls, trainer: SemanticTrainer, scfg: SemanticConfig) -> "TrainingState":
-        return cls(trainer, scfg)
-
     def next_view(self) -> int:
         """One view per iteration, each epoch a fresh random permutation of the training views."""
         if not self.order:
@@ -375,50 +381,88 @@ class TrainingState:
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
 
-    @classmethod
-    def load(cls, trainer: SemanticTrainer, path: Path) -> "TrainingState":
-        if not path.is_file():
-            raise input_error(path, "no checkpoint to resume from", "run without --resume to start afresh")
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # torch raises many types for a damaged file
-            raise input_error(path, f"corrupt checkpoint ({type(exc).__name__})", "delete it and rerun without --resume") from None
-        if not isinstance(data, dict) or data.get("version") != CHECKPOINT_VERSION:
-            raise input_error(path, "not a semantic checkpoint of this version", "delete it and rerun without --resume")
-        saved = from_dict(SemanticConfig, data["semantic"])
+    def restore(self, data: dict[str, Any], path: Path) -> None:
+        trainer = self.trainer
         if data["n_gaussians"] != len(trainer.gaussians) or data["track_ids"] != trainer.track_ids:
             raise input_error(path, "checkpoint was made from other geometry or priors", "rerun without --resume")
-        if saved != trainer.scfg:
-            raise input_error(path, "checkpoint was made with other semantic settings", "resume with the same options, or rerun without --resume")
-        state = cls(trainer, saved)
         with torch.no_grad():
-            state.features.copy_(data["features"].to(trainer.device))
-        state.head.load_state_dict(data["head"])
-        state.optimizer.load_state_dict(data["optimizer"])
-        state.anchors = data["anchors"].to(trainer.device)
-        state.ema.load_state_dict(data["ema"])
-        state.rng.bit_generator.state = data["rng"]
+            self.features.copy_(data["features"].to(trainer.device))
+        self.head.load_state_dict(data["head"])
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.anchors = data["anchors"].to(trainer.device)
+        self.ema.load_state_dict(data["ema"])
+        self.rng.bit_generator.state = data["rng"]
         torch.set_rng_state(data["torch_rng"])
-        state.order = list(data["order"])
-        state.step = int(data["step"])
-        state.loss_rows = [tuple(r) for r in data["loss_rows"]]
-        state.gsfl_rows = [tuple(r) for r in data["gsfl_rows"]]
-        state.train_seconds = float(data["train_seconds"])
-        return state
+        self.order = list(data["order"])
+        self.step = int(data["step"])
+        self.loss_rows = [tuple(r) for r in data["loss_rows"]]
+        self.gsfl_rows = [tuple(r) for r in data["gsfl_rows"]]
+        self.train_seconds = float(data["train_seconds"])
 
 
-def run_semantic(run_dir: Path, semantic: SemanticConfig, resume: bool = False) -> dict[str, Any]:
-    """`sadgs semantic RUN`: train the run's semantic field with these settings and record the stage."""
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise input_error(path, "no checkpoint to resume from", "run without --resume to start afresh")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise input_error(path, f"corrupt checkpoint ({type(exc).__name__})", "delete it and rerun without --resume") from None
+    if not isinstance(data, dict) or data.get("version") != CHECKPOINT_VERSION:
+        raise input_error(path, "not a semantic checkpoint of this version", "delete it and rerun without --resume")
+    return data
+
+
+def _differences(a: Any, b: Any, prefix: str = "semantic") -> list[str]:
+    """Dotted names of the fields where two (nested) configs differ."""
+    out: list[str] = []
+
+    def walk(x: dict, y: dict, path: str) -> None:
+        for key, value in x.items():
+            if isinstance(value, dict):
+                walk(value, y.get(key, {}), f"{path}.{key}")
+            elif value != y.get(key):
+                out.append(f"{path}.{key}")
+
+    walk(to_dict(a), to_dict(b), prefix)
+    return out
+
+
+def run_semantic(
+    run_dir: Path,
+    semantic: SemanticConfig,
+    *,
+    resume: bool = False,
+    on_step: Callable[[int], None] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """`sadgs semantic RUN`: train the run's semantic field and record the stage.
+
+    `resume=True` continues from `RUN/semantic/checkpoint.pt` with the settings stored in it (differing
+    command-line settings are named and ignored), as the geometry stage does.
+    """
     if semantic.iterations <= 0:
         raise SadgsError(f"--semantic.iterations must be positive, got {semantic.iterations}")
     run = RunFolder(run_dir)
     if not run.root.is_dir():
         raise input_error(run.root, "run folder not found", "create it with `sadgs geometry DATA --out RUN`")
+    checkpoint_path = run.root / "semantic" / "checkpoint.pt"
+    checkpoint = None
+    if resume:
+        checkpoint = read_checkpoint(checkpoint_path)
+        saved = from_dict(SemanticConfig, checkpoint["semantic"])
+        ignored = _differences(semantic, saved)
+        if ignored:
+            print(f"resuming with the checkpoint's settings; ignoring the command line's {', '.join(ignored)}")
+        semantic = saved
+    elif checkpoint_path.exists() and run.stage_status("semantic") in ("running", "interrupted"):
+        raise input_error(
+            checkpoint_path, "an unfinished semantic run is here", "pass --resume to continue it, or delete RUN/semantic to start over"
+        )
     cfg = dataclasses.replace(run.load_config(), semantic=semantic)
     trainer = SemanticTrainer(run, cfg)
     with run.stage("semantic") as record:
         run.save_config(cfg)
-        metrics = trainer.train(resume=resume)
+        metrics = trainer.train(checkpoint, on_step=on_step, progress=progress)
         for path in metrics.pop("outputs"):
             record.output(path)
         record.metrics.update({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
