@@ -130,7 +130,7 @@ class SemanticTrainer:
         path = self.run.root / "priors" / "descriptions.json"
         texts = per_view_texts(read_descriptions(path), self.track_ids, self.scene.cameras, path)
         encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
-        encoder = get_text_encoder(encoder_cfg, self.run.root / "priors" / "text_cache")
+        encoder = get_text_encoder(encoder_cfg, self.run.root / "semantic" / "text_cache")
         if encoder.dim != self.anchor_dim:
             raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
         unique = sorted({t for per_view in texts for ts in per_view for t in ts})

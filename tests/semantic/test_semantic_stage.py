@@ -1,0 +1,130 @@
+"""The semantic stage end to end on a tiny run (see conftest.py): outputs, loss, GSFL, resume, bad input."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from semantic_tiny_run import H, W, make_tiny_run
+
+from sadgs.config import demo_preset
+from sadgs.errors import SadgsError
+from sadgs.priors.formats import write_track_mask
+from sadgs.runs import RunFolder
+from sadgs.semantic.head import load_head
+from sadgs.semantic.stage import run_semantic
+from sadgs.semantic.supervision import SadgsWarning
+
+
+def tiny_config(iterations=60, **gsfl):
+    cfg = demo_preset().semantic
+    return dataclasses.replace(
+        cfg,
+        iterations=iterations,
+        checkpoint_every=25,
+        backend="torch",
+        gsfl=dataclasses.replace(cfg.gsfl, anchor_every=10, **gsfl),
+    )
+
+
+def test_stage_trains_and_writes_every_output(tiny_run):
+    metrics = run_semantic(tiny_run, tiny_config(), progress=False)
+    out = tiny_run / "semantic"
+    for name in ("point_cloud.ply", "head.safetensors", "head.json", "loss.csv", "loss.png", "gsfl.csv", "gsfl.png",
+                 "metrics.json", "gsfl_truth.json", "gsfl_truth.csv", "checkpoint.pt"):
+        assert (out / name).is_file(), name
+    assert RunFolder(tiny_run).is_complete("semantic")
+    assert metrics["loss_last_tenth"] < 0.7 * metrics["loss_first_tenth"]
+    head, encoder = load_head(out)
+    assert encoder == "minilm" and head.out_dim == 384
+    from sadgs.gaussians.ply import load_ply
+
+    g = load_ply(out / "point_cloud.ply")
+    assert g.features is not None and g.features.shape[1] == 16
+    rows = (out / "gsfl.csv").read_text().splitlines()
+    assert rows[0] == "step,view,active,tau_conf,mean_consistency,update_rate,fixed,broken"
+    assert len(rows) == 61
+    warmup = metrics["gsfl_warmup"]
+    assert rows[warmup].split(",")[2] == "0" and rows[warmup + 1].split(",")[2] == "1"
+    truth = json.loads((out / "gsfl_truth.json").read_text())
+    total = truth["total"]
+    assert total["wrong"] > 0 and total["right"] > 0
+    assert 0 <= total["fixed"] <= total["wrong"] and 0 <= total["broken"] <= total["right"]
+    assert set(truth["frames"]) == {"frame_01.png", "frame_02.png", "frame_03.png"}
+
+
+def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
+    reference_run = make_tiny_run(tmp_path / "reference", minilm)
+    run_semantic(reference_run, tiny_config(40), progress=False)
+
+    def stop_at_17(step):
+        if step == 17:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_semantic(tiny_run, tiny_config(40), on_step=stop_at_17, progress=False)
+    assert RunFolder(tiny_run).stage_status("semantic") == "interrupted"
+    with pytest.raises(SadgsError, match="pass --resume"):
+        run_semantic(tiny_run, tiny_config(40), progress=False)
+    run_semantic(tiny_run, tiny_config(40), resume=True, progress=False)
+    assert (tiny_run / "semantic" / "loss.csv").read_text() == (reference_run / "semantic" / "loss.csv").read_text()
+    from sadgs.gaussians.ply import load_ply
+
+    a = load_ply(tiny_run / "semantic" / "point_cloud.ply").features
+    b = load_ply(reference_run / "semantic" / "point_cloud.ply").features
+    torch.testing.assert_close(a, b)
+
+
+def test_gsfl_off_writes_no_gsfl_outputs(tiny_run):
+    metrics = run_semantic(tiny_run, tiny_config(20, enabled=False), progress=False)
+    assert not metrics["gsfl"]
+    assert not (tiny_run / "semantic" / "gsfl.csv").exists()
+
+
+def test_per_view_baseline_trains_without_gsfl(tiny_run):
+    cfg = dataclasses.replace(tiny_config(30), targets="per-view")
+    metrics = run_semantic(tiny_run, cfg, progress=False)
+    assert metrics["targets"] == "per-view" and not metrics["gsfl"]
+    assert metrics["loss_last_tenth"] < metrics["loss_first_tenth"]
+
+
+def test_mask_id_without_anchor_is_background_and_anchor_without_pixels_is_ignored(tmp_path, minilm):
+    run = make_tiny_run(tmp_path, minilm, extra_mask_id=77, extra_anchor=True)
+    with pytest.warns(SadgsWarning) as record:
+        metrics = run_semantic(run, tiny_config(5), progress=False)
+    messages = " ".join(str(w.message) for w in record)
+    assert "mask ids [77] have no anchor" in messages and "track ids [9] have no pixel" in messages
+    assert metrics["unanchored_mask_ids"] == [77] and metrics["ignored_anchor_ids"] == [9]
+    assert metrics["tracks"] == [1, 2]
+
+
+def test_incomplete_geometry_or_priors_is_a_one_line_error(tiny_run):
+    run = RunFolder(tiny_run)
+    run.mark("priors", "interrupted")
+    with pytest.raises(SadgsError, match="stage 'priors' is not complete"):
+        run_semantic(tiny_run, tiny_config(5), progress=False)
+    run.mark("geometry", "failed")
+    with pytest.raises(SadgsError, match="stage 'geometry' is not complete"):
+        run_semantic(tiny_run, tiny_config(5), progress=False)
+    assert run.stage_status("semantic") is None
+
+
+def test_mask_of_the_wrong_size_fails_from_the_cli_with_one_line(tiny_run):
+    write_track_mask(tiny_run / "priors" / "masks" / "frame_02.png", np.ones((H // 2, W), np.int64))
+    result = subprocess.run(
+        [sys.executable, "-m", "sadgs", "semantic", str(tiny_run), "--preset", "demo", "--semantic.iterations", "3"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "frame_02.png: mask is 32×12 but camera frame_02.png is 32×24" in lines[0]
+    assert RunFolder(tiny_run).stage_status("semantic") is None
+
+
+def test_resume_without_checkpoint_is_an_error(tiny_run):
+    with pytest.raises(SadgsError, match="no checkpoint to resume from"):
+        run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
