@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
     "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),
     "synth": ("sadgs.scene.synthetic.command:SynthCommand", "write a synthetic tabletop scene with ground truth and noisy priors"),
+    "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""
