@@ -82,11 +82,11 @@ def make_tiny_run(root: Path, encoder, *, extra_mask_id: int | None = None, extr
         c2w = np.eye(4)
         c2w[0, 3], c2w[2, 3] = cx, DEPTH
         frames.append({"file_path": f"images/{name}", "transform_matrix": c2w.tolist()})
-        np.save(scene / "ground_truth" / "ids" / f"frame_{i:02d}.npy", _plane_ids(cx, None))
+        write_track_mask(scene / "ground_truth" / "ids" / f"frame_{i:02d}.png", _plane_ids(cx, None))
     (scene / "transforms.json").write_text(
         json.dumps({"fl_x": FOCAL, "fl_y": FOCAL, "cx": W / 2, "cy": H / 2, "w": W, "h": H, "frames": frames})
     )
-    (scene / "ground_truth" / "tracks.json").write_text(json.dumps({"1": {"instance": 1}, "2": {"instance": 2}}))
+    (scene / "ground_truth" / "tracks.json").write_text(json.dumps({"tracks": {"1": {"object_id": 1}, "2": {"object_id": 2}}}))
 
     run_dir = root / "run"
     run = RunFolder(run_dir)

@@ -1,6 +1,9 @@
 """Fixed/broken pixel accounting of GSFL against ground truth."""
 
 import numpy as np
+import pytest
+
+from sadgs.errors import SadgsError
 
 from sadgs.semantic.truth import TruthReport, count_truth, read_track_instances
 
@@ -22,5 +25,8 @@ def test_fixed_and_broken_counts():
 
 
 def test_track_instances_from_a_mapping(tmp_path):
-    (tmp_path / "tracks.json").write_text('{"3": {"name": "mug", "instance": 7}, "4": 8}')
+    (tmp_path / "tracks.json").write_text('{"tracks": {"3": {"name": "mug", "object_id": 7}, "4": {"object_id": 8}}}')
     assert read_track_instances(tmp_path / "tracks.json") == {3: 7, 4: 8}
+    (tmp_path / "tracks.json").write_text('{"tracks": {"3": {"name": "mug"}}}')
+    with pytest.raises(SadgsError, match="track '3' has no integer object_id"):
+        read_track_instances(tmp_path / "tracks.json")

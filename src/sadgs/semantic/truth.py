@@ -1,7 +1,8 @@
 """GSFL against ground truth, where a scene has it (the synthetic demo scene).
 
-`DATA/ground_truth/ids/<stem>.npy` holds each pixel's true object instance (0 = background) and
-`DATA/ground_truth/tracks.json` maps track ids to those instances. Over the foreground pixels Ω that the
+`DATA/ground_truth/ids/<stem>.png` (16-bit, or `.npy`) holds each pixel's true object id (0 = background)
+and `DATA/ground_truth/tracks.json` (`sadgs synth`: {"tracks": {id: {"object_id", ...}}}) maps track ids
+to those objects. Over the foreground pixels Ω that the
 tracker gives to an anchored track, a pixel is *right* when its track's instance is the true one and
 *wrong* otherwise; GSFL *fixed* a wrong pixel when the refined label's instance is the true one, and
 *broke* a right pixel when the refined label's is not. Tracker pixels on true background are wrong and
@@ -18,42 +19,32 @@ import numpy as np
 
 from sadgs.errors import input_error
 from sadgs.io import read_json
+from sadgs.priors.formats import read_track_mask
 from sadgs.scene.types import Camera
 
 
-def _instance_of(entry: Any) -> int | None:
-    """The GT instance id of one tracks.json entry: an int, or a dict with an instance-like key."""
-    if isinstance(entry, int):
-        return entry
-    if isinstance(entry, dict):
-        for key in ("instance", "instance_id", "gt_id", "id", "object_id"):
-            if isinstance(entry.get(key), int):
-                return int(entry[key])
-    return None
-
-
 def read_track_instances(path: Path) -> dict[int, int]:
-    """tracks.json → {track id: GT instance id}."""
+    """tracks.json → {track id: GT object id}."""
     data = read_json(path)
-    tracks = data.get("tracks", data) if isinstance(data, dict) else data
-    if isinstance(tracks, list):
-        items = [(e.get("track", e.get("track_id")), e) for e in tracks if isinstance(e, dict)]
-    elif isinstance(tracks, dict):
-        items = list(tracks.items())
-    else:
-        items = []
+    tracks = data.get("tracks") if isinstance(data, dict) else None
+    if not isinstance(tracks, dict):
+        raise input_error(path, 'expected {"tracks": {track id: {"object_id": int}}}', "regenerate the scene with `sadgs synth`")
     result: dict[int, int] = {}
-    for key, entry in items:
-        instance = _instance_of(entry)
+    for key, entry in tracks.items():
         try:
-            track = int(key)
-        except (TypeError, ValueError):
-            continue
-        if instance is not None:
-            result[track] = instance
-    if not result:
-        raise input_error(path, "no track → instance mapping found", "regenerate the scene with `sadgs synth`")
+            result[int(key)] = int(entry["object_id"])
+        except (TypeError, ValueError, KeyError):
+            raise input_error(path, f"track {key!r} has no integer object_id", "regenerate the scene with `sadgs synth`") from None
     return result
+
+
+def _read_ids(root: Path, camera: Camera) -> np.ndarray | None:
+    stem = Path(camera.name).stem
+    if (root / f"{stem}.png").is_file():
+        return read_track_mask(root / f"{stem}.png").astype(np.int64)
+    if (root / f"{stem}.npy").is_file():
+        return np.load(root / f"{stem}.npy").astype(np.int64)
+    return None
 
 
 @dataclass
@@ -71,10 +62,9 @@ class GroundTruth:
             return None
         ids = {}
         for camera in cameras:
-            path = root / "ids" / f"{Path(camera.name).stem}.npy"
-            if not path.is_file():
+            array = _read_ids(root / "ids", camera)
+            if array is None:
                 return None
-            array = np.load(path).astype(np.int64)
             if array.shape != (camera.height, camera.width):
                 return None  # ground truth at another resolution (e.g. a downscaled run): not comparable
             ids[camera.name] = array
