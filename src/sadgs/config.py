@@ -288,12 +288,14 @@ def demo_preset() -> PipelineConfig:
             cfg.geometry.densify, refine_start_iter=200, refine_stop_iter=1000, refine_every=100, reset_every=100_000
         ),
     )
+    # 800 one-view iterations (~15 epochs of the 52 training views) fit the 90 s budget of the cpu backend
+    # at 160×120; the GSFL schedule scales by fraction, and Δ_anc keeps the paper's 40 updates per run.
     cfg.semantic = dataclasses.replace(
         cfg.semantic,
-        iterations=1500,
-        checkpoint_every=500,
+        iterations=800,
+        checkpoint_every=200,
         lr_features=1e-2,
-        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=100),
+        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=20),
     )
     return cfg
 

@@ -126,11 +126,12 @@ class SemanticTrainer:
         """(V_train, K, D): each training view's own description embedding of each kept track."""
         from sadgs.priors.formats import read_descriptions
         from sadgs.priors.text_encoders import get_text_encoder
+        from sadgs.query.field import text_cache_dir
 
         path = self.run.root / "priors" / "descriptions.json"
         texts = per_view_texts(read_descriptions(path), self.track_ids, self.scene.cameras, path)
         encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
-        encoder = get_text_encoder(encoder_cfg, self.run.root / "semantic" / "text_cache")
+        encoder = get_text_encoder(encoder_cfg, text_cache_dir(self.run.root))
         if encoder.dim != self.anchor_dim:
             raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
         unique = sorted({t for per_view in texts for ts in per_view for t in ts})
