@@ -3,7 +3,8 @@ complete, tracker masks with a known error strip and exact ground truth.
 
 Scene: two squares of Gaussians in the plane z = 0, track 1 at x ∈ [−1.2, −0.1], track 2 at
 x ∈ [0.1, 1.2], y ∈ [−0.8, 0.8]; cameras at z = 3 looking down −z (OpenGL), slightly shifted in x.
-The tracker gives the inner third of object 2 (x ∈ [0.1, 0.45]) to track 1 in every view: GT says 2.
+The tracker gives the inner third of object 2 (x ∈ [0.1, 0.45]) to track 1 (GT says 2) in every view, or
+only in the views listed in `wrong_views` (an identity error that the other views contradict).
 """
 
 from __future__ import annotations
@@ -67,8 +68,16 @@ def _plane_ids(camera_x: float, strip_to: int | None) -> np.ndarray:
     return ids
 
 
-def make_tiny_run(root: Path, encoder, *, extra_mask_id: int | None = None, extra_anchor: bool = False) -> Path:
-    """Write scene + run folder under `root`; return the run folder."""
+def make_tiny_run(
+    root: Path,
+    encoder,
+    *,
+    extra_mask_id: int | None = None,
+    extra_anchor: bool = False,
+    camera_x: tuple[float, ...] = CAMERA_X,
+    wrong_views: set[int] | None = None,
+) -> Path:
+    """Write scene + run folder under `root`; return the run folder. View 0 is the test view (test_every 8)."""
     from sadgs.gaussians.ply import save_ply
     from sadgs.priors.anchors import build_anchors, save_anchors
 
@@ -76,7 +85,7 @@ def make_tiny_run(root: Path, encoder, *, extra_mask_id: int | None = None, extr
     (scene / "images").mkdir(parents=True)
     (scene / "ground_truth" / "ids").mkdir(parents=True)
     frames = []
-    for i, cx in enumerate(CAMERA_X):
+    for i, cx in enumerate(camera_x):
         name = f"frame_{i:02d}.png"
         Image.fromarray(np.full((H, W, 3), 128, np.uint8)).save(scene / "images" / name)
         c2w = np.eye(4)
@@ -98,14 +107,14 @@ def make_tiny_run(root: Path, encoder, *, extra_mask_id: int | None = None, extr
         rec.output(run_dir / "geometry" / "point_cloud.ply")
     with run.stage("priors") as rec:
         priors = run_dir / "priors"
-        for i, cx in enumerate(CAMERA_X):
-            ids = _plane_ids(cx, strip_to=1)
+        for i, cx in enumerate(camera_x):
+            ids = _plane_ids(cx, strip_to=1 if wrong_views is None or i in wrong_views else None)
             if extra_mask_id is not None:
                 ids[0, 0] = extra_mask_id
             write_track_mask(priors / "masks" / f"frame_{i:02d}.png", ids)
             rec.output(priors / "masks" / f"frame_{i:02d}.png")
         descriptions = {
-            track: [{"view": f"frame_{j % len(CAMERA_X):02d}.png", "text": t} for j, t in enumerate(texts)]
+            track: [{"view": f"frame_{j % len(camera_x):02d}.png", "text": t} for j, t in enumerate(texts)]
             for track, texts in DESCRIPTIONS.items()
         }
         if extra_anchor:

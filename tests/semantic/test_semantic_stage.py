@@ -56,6 +56,17 @@ def test_stage_trains_and_writes_every_output(tiny_run):
     assert set(truth["frames"]) == {"frame_01.png", "frame_02.png", "frame_03.png"}
 
 
+def test_gsfl_fixes_an_identity_error_that_the_other_views_contradict(tmp_path, minilm):
+    camera_x = tuple(np.linspace(-0.2, 0.2, 8))
+    run = make_tiny_run(tmp_path, minilm, camera_x=camera_x, wrong_views={3})
+    metrics = run_semantic(run, tiny_config(120), progress=False)
+    truth = json.loads((run / "semantic" / "gsfl_truth.json").read_text())
+    wrong_frame = truth["frames"]["frame_03.png"]
+    assert wrong_frame["wrong"] > 0 and wrong_frame["fixed"] > 0.9 * wrong_frame["wrong"]
+    assert truth["total"]["broken"] == 0
+    assert metrics["gsfl_mean_update_rate"] > 0
+
+
 def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
     reference_run = make_tiny_run(tmp_path / "reference", minilm)
     run_semantic(reference_run, tiny_config(40), progress=False)
