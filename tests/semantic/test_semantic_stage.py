@@ -139,3 +139,10 @@ def test_mask_of_the_wrong_size_fails_from_the_cli_with_one_line(tiny_run):
 def test_resume_without_checkpoint_is_an_error(tiny_run):
     with pytest.raises(SadgsError, match="no checkpoint to resume from"):
         run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
+
+
+def test_corrupt_checkpoint_is_a_one_line_error(tiny_run):
+    (tiny_run / "semantic").mkdir()
+    (tiny_run / "semantic" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SadgsError, match="checkpoint.pt: corrupt checkpoint"):
+        run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
