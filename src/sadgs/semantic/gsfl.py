@@ -93,6 +93,10 @@ class Refinement:
     """(P,) bool: passed all enabled gates (M'(u,v) ← k*)."""
     changed: torch.Tensor
     """(P,) bool: accepted and k* differs from the tracker's label: the relabelled pixels."""
+    acceptance: torch.Tensor
+    """(P,) bool: s_k* ≥ τ_acc (the Gate 2 test, whether or not Gate 2 is enabled)."""
+    clear_margin: torch.Tensor
+    """(P,) bool: s_k* − s_(2) ≥ δ (the Gate 3 test, whether or not Gate 3 is enabled)."""
 
     @property
     def update_rate(self) -> float:
@@ -128,13 +132,15 @@ def refine_labels(
         k_star = torch.zeros(n_pixels, dtype=torch.long, device=similarity.device)
     everyone = torch.ones(n_pixels, dtype=torch.bool, device=similarity.device)
     candidates = consistency < tau_conf if gate1 else everyone
+    acceptance = best >= tau_acc
+    clear_margin = best - second >= margin
     accepted = candidates
     if gate2:
-        accepted = accepted & (best >= tau_acc)
+        accepted = accepted & acceptance
     if gate3:
-        accepted = accepted & (best - second >= margin)
+        accepted = accepted & clear_margin
     refined = torch.where(accepted, k_star, labels)
-    return Refinement(labels=refined, candidates=candidates, accepted=accepted, changed=accepted & (k_star != labels))
+    return Refinement(refined, candidates, accepted, accepted & (k_star != labels), acceptance, clear_margin)
 
 
 # ---- anchor EMA -------------------------------------------------------------------------------------

@@ -263,7 +263,7 @@ class SemanticTrainer:
             rendered, depth = self.render(view, state.features)
             result = self._gsfl(view, state.head(rendered), depth, state.anchors, self.scfg.iterations - 1)
             report.frames[view.camera.name] = count_truth(
-                view.labels.cpu().numpy(), result.labels.cpu().numpy(), view.true_ids, self.instance_of_label
+                view.labels.cpu().numpy(), result.labels.cpu().numpy(), view.true_ids, self.instance_of_label, result.refinement
             )
         return report
 

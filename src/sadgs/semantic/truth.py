@@ -7,13 +7,16 @@ tracker gives to an anchored track, a pixel is *right* when its track's instance
 *wrong* otherwise; GSFL *fixed* a wrong pixel when the refined label's instance is the true one, and
 *broke* a right pixel when the refined label's is not. Tracker pixels on true background are wrong and
 cannot be fixed (GSFL relabels only to another object); they are counted as `wrong_on_background`.
+Where a wrong pixel was stopped: `wrong_not_candidate` (C ≥ τ_conf, Gate 1), and among the candidates
+`wrong_low_similarity` (s_k* < τ_acc, Gate 2's test) and `wrong_small_margin` (s_k* − s_(2) < δ, Gate 3's
+test); the last two may overlap and are counted whether or not the gate is enabled.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +24,9 @@ from sadgs.errors import input_error
 from sadgs.io import read_json
 from sadgs.priors.formats import read_track_mask
 from sadgs.scene.types import Camera
+
+if TYPE_CHECKING:
+    from sadgs.semantic.gsfl import Refinement
 
 
 def read_track_instances(path: Path) -> dict[int, int]:
@@ -82,6 +88,9 @@ class TruthCounts:
     wrong_on_background: int = 0
     fixed: int = 0
     broken: int = 0
+    wrong_not_candidate: int = 0
+    wrong_low_similarity: int = 0
+    wrong_small_margin: int = 0
 
     def add(self, other: "TruthCounts") -> None:
         for name in self.__dataclass_fields__:
@@ -95,20 +104,31 @@ class TruthCounts:
 
 
 def count_truth(
-    tracker: np.ndarray, refined: np.ndarray, true_ids: np.ndarray, instance_of_label: np.ndarray
+    tracker: np.ndarray,
+    refined: np.ndarray,
+    true_ids: np.ndarray,
+    instance_of_label: np.ndarray,
+    refinement: "Refinement | None" = None,
 ) -> TruthCounts:
-    """Counts over P foreground pixels: tracker/refined labels are anchor indices, true_ids instances."""
+    """Counts over P foreground pixels: tracker/refined labels are anchor indices, true_ids instances;
+    with the `Refinement`, also which gate test stopped the wrong pixels."""
     tracker_instance = instance_of_label[tracker]
     refined_instance = instance_of_label[refined]
     right = tracker_instance == true_ids
     wrong = ~right
-    return TruthCounts(
+    counts = TruthCounts(
         right=int(right.sum()),
         wrong=int(wrong.sum()),
         wrong_on_background=int((wrong & (true_ids == 0)).sum()),
         fixed=int((wrong & (refined_instance == true_ids)).sum()),
         broken=int((right & (refined_instance != true_ids)).sum()),
     )
+    if refinement is not None:
+        candidate = refinement.candidates.cpu().numpy()
+        counts.wrong_not_candidate = int((wrong & ~candidate).sum())
+        counts.wrong_low_similarity = int((wrong & candidate & ~refinement.acceptance.cpu().numpy()).sum())
+        counts.wrong_small_margin = int((wrong & candidate & ~refinement.clear_margin.cpu().numpy()).sum())
+    return counts
 
 
 @dataclass
@@ -123,8 +143,10 @@ class TruthReport:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "definition": "over tracker-foreground pixels with an anchor: wrong = track's GT instance is not the pixel's; "
-            "fixed = wrong and the refined label's instance is right; broken = right and the refined label's is not",
+            "definition": "over tracker-foreground pixels with an anchor: wrong = track's GT object is not the pixel's; "
+            "fixed = wrong and the refined label's object is right; broken = right and the refined label's is not; "
+            "wrong_not_candidate: C >= tau_conf (gate 1); wrong_low_similarity: candidate with s* < tau_acc; "
+            "wrong_small_margin: candidate with s* - s2 < margin",
             "total": self.total().as_dict(),
             "frames": {name: c.as_dict() for name, c in sorted(self.frames.items())},
         }
