@@ -144,6 +144,16 @@ class SemanticConfig:
     lr_features: float = 2.5e-3
     lr_head: float = 1e-3
     init_feature_std: float = 0.1
+    background_weight: float = 1.0
+    """Weight of a background term added to L_sad (0 = the paper's loss exactly). The paper supervises only
+    the foreground Ω, which leaves the features of the table, walls and sky untrained, so a text query lights
+    them up (on the demo scene 80% of the table passed relevancy > 0.5 for "red mug"). The term applies the
+    same L2 + ½(1−cos) distance, over the tracker's background pixels (id 0), to the normalised mean of the
+    query's canonical phrases (object, things, stuff, texture): such a feature loses every pairwise softmax
+    of the relevancy rule, so background is irrelevant to any query by construction."""
+    background_samples: int = 4096
+    """Background pixels drawn (uniformly, with replacement) per iteration for that term: an unbiased mean
+    at a fixed cost, instead of running φ on the whole background."""
     """f_i start as N(0, std²): small and random, so φ starts near its bias and views are not all equal."""
     gsfl: GSFLConfig = field(default_factory=GSFLConfig)
     checkpoint_every: int = 5000

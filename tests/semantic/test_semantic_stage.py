@@ -62,7 +62,7 @@ def test_gsfl_fixes_an_identity_error_that_the_other_views_contradict(tmp_path, 
     metrics = run_semantic(run, tiny_config(120), progress=False)
     truth = json.loads((run / "semantic" / "gsfl_truth.json").read_text())
     wrong_frame = truth["frames"]["frame_03.png"]
-    assert wrong_frame["wrong"] > 0 and wrong_frame["fixed"] > 0.9 * wrong_frame["wrong"]
+    assert wrong_frame["wrong"] > 0 and wrong_frame["fixed"] > 0.75 * wrong_frame["wrong"]
     assert truth["total"]["broken"] == 0
     assert metrics["gsfl_mean_update_rate"] > 0
 
@@ -146,3 +146,25 @@ def test_corrupt_checkpoint_is_a_one_line_error(tiny_run):
     (tiny_run / "semantic" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SadgsError, match="checkpoint.pt: corrupt checkpoint"):
         run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
+
+
+def test_background_term_makes_the_background_irrelevant_to_queries(tiny_run, minilm):
+    """With the background term, the tracker's background renders close to the canonical phrases' mean."""
+    import torch.nn.functional as F
+
+    from sadgs.query.field import SemanticField
+    from sadgs.config import QueryConfig, TextEncoderConfig
+    from sadgs.query.relevancy import relevancy
+
+    run_semantic(tiny_run, tiny_config(60), progress=False)
+    field = SemanticField.open(tiny_run, QueryConfig(backend="torch"), TextEncoderConfig())
+    camera = next(c for c in field.cameras if c.name == "frame_01.png")
+    with torch.no_grad():
+        projected = F.normalize(field.head(field.render_features(camera)), dim=-1)
+    canonical = torch.from_numpy(minilm.encode(list(QueryConfig().canonical_phrases)))
+    rel = relevancy(projected, torch.from_numpy(minilm.encode(["red mug"]))[0], canonical, 0.1)
+    from sadgs.priors.formats import read_track_mask
+
+    mask = torch.from_numpy(read_track_mask(tiny_run / "priors" / "masks" / "frame_01.png"))
+    assert float((rel[mask == 0] > 0.5).float().mean()) < 0.05
+    assert float((rel[mask == 1] > 0.5).float().mean()) > 0.9

@@ -6,6 +6,10 @@ map F and expected depth D with `sadgs.render.rasterize`, applies φ at the fore
 only pixels the loss and GSFL read), lets GSFL turn the tracker's mask M_2D into M', and steps Adam on
 {f_i} and φ. Anchors change only through the tracked-mask EMA (no gradient).
 
+Background: the paper's L_sad covers Ω only; with `background_weight` > 0 the tracker's background pixels
+(a fixed-size sample per iteration) are pulled to the normalised mean of the canonical query phrases, so
+that queries do not light up untrained background (see SemanticConfig.background_weight).
+
 Targets: `anchor` (SAD) uses the consensus anchor a_k of the pixel's label; `per-view` (baseline) uses
 the embedding of that view's own description of k (nearest described view in trajectory order when the
 view has none, see `supervision.per_view_texts`), encoded with the anchors' encoder; GSFL is off there.
@@ -47,6 +51,8 @@ class TrainingView:
     K: torch.Tensor
     foreground: torch.Tensor
     """(P,) flat pixel indices of Ω (row-major)."""
+    background: torch.Tensor
+    """Flat indices of the tracker's background pixels (id 0), for the background term."""
     labels: torch.Tensor
     """(P,) the tracker's label at those pixels, as anchor indices."""
     true_ids: np.ndarray | None
@@ -81,9 +87,8 @@ class SemanticTrainer:
             raise SadgsError(f"{run.data_path()}: the scene has no training views")
         self.gaussians = load_ply(run.root / "geometry" / "point_cloud.ply").to(self.device)
         self.anchor_set = load_anchors(priors)
-        maps = build_label_maps(
-            read_masks(priors / "masks", train), [int(i) for i in self.anchor_set.ids], priors / "anchors.json"
-        )
+        masks = read_masks(priors / "masks", train)
+        maps = build_label_maps(masks, [int(i) for i in self.anchor_set.ids], priors / "anchors.json")
         self.track_ids = maps.track_ids
         self.label_maps = maps
         vectors = np.asarray(self.anchor_set.vectors, dtype=np.float32)[maps.anchor_rows]
@@ -99,6 +104,7 @@ class SemanticTrainer:
         for i, camera in enumerate(train):
             flat = maps.labels[camera.name].reshape(-1)
             fg = np.flatnonzero(flat != BACKGROUND)
+            bg = np.flatnonzero(masks[camera.name].reshape(-1) == 0)
             true_ids = self.truth.ids[camera.name].reshape(-1)[fg] if self.truth else None
             self.views.append(
                 TrainingView(
@@ -107,6 +113,7 @@ class SemanticTrainer:
                     viewmats[i : i + 1],
                     Ks[i : i + 1],
                     torch.from_numpy(fg).to(self.device),
+                    torch.from_numpy(bg).to(self.device),
                     torch.from_numpy(flat[fg]).to(self.device),
                     true_ids,
                 )
@@ -118,6 +125,7 @@ class SemanticTrainer:
         self.scales = g.scales.detach()
         self.opacities = g.opacities.detach()
         self.per_view_targets = self._per_view_targets() if self.scfg.targets == "per-view" else None
+        self.background_target = self._background_target() if self.scfg.background_weight > 0 else None
         self.gsfl_on = self.scfg.gsfl.enabled and self.scfg.targets == "anchor"
         self.schedule = GSFLSchedule.from_config(self.scfg.gsfl, self.scfg.iterations)
 
@@ -125,15 +133,10 @@ class SemanticTrainer:
     def _per_view_targets(self) -> torch.Tensor:
         """(V_train, K, D): each training view's own description embedding of each kept track."""
         from sadgs.priors.formats import read_descriptions
-        from sadgs.priors.text_encoders import get_text_encoder
-        from sadgs.query.field import text_cache_dir
 
         path = self.run.root / "priors" / "descriptions.json"
         texts = per_view_texts(read_descriptions(path), self.track_ids, self.scene.cameras, path)
-        encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
-        encoder = get_text_encoder(encoder_cfg, text_cache_dir(self.run.root))
-        if encoder.dim != self.anchor_dim:
-            raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
+        encoder = self._encoder()
         unique = sorted({t for per_view in texts for ts in per_view for t in ts})
         vectors = dict(zip(unique, encoder.encode(unique)))
         table = np.zeros((len(self.views), len(self.track_ids), self.anchor_dim), np.float32)
@@ -143,9 +146,25 @@ class SemanticTrainer:
                 table[v, k] = mean / max(float(np.linalg.norm(mean)), 1e-12)
         return torch.from_numpy(table).to(self.device)
 
+    def _encoder(self):
+        from sadgs.priors.text_encoders import get_text_encoder
+        from sadgs.query.field import text_cache_dir
+
+        encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
+        encoder = get_text_encoder(encoder_cfg, text_cache_dir(self.run.root))
+        if encoder.dim != self.anchor_dim:
+            raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
+        return encoder
+
+    def _background_target(self) -> torch.Tensor:
+        """(D,) normalised mean of the canonical phrases' embeddings (see SemanticConfig.background_weight)."""
+        vectors = self._encoder().encode(list(self.cfg.query.canonical_phrases))
+        mean = vectors.mean(axis=0)
+        return torch.from_numpy(mean / max(float(np.linalg.norm(mean)), 1e-12)).to(self.device)
+
     # ---- one view -----------------------------------------------------------------------------------
     def render(self, view: TrainingView, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rendered features at Ω (P, d) and the full H×W expected depth (no gradient)."""
+        """Rendered features (H·W, d), row-major, and the H×W expected depth (no gradient)."""
         from sadgs.render import rasterize
 
         camera = view.camera
@@ -162,7 +181,7 @@ class SemanticTrainer:
             backgrounds=torch.zeros(1, features.shape[1], device=self.device),
             backend=self.scfg.backend,
         )
-        rendered = out.colors[0].reshape(-1, features.shape[1])[view.foreground]
+        rendered = out.colors[0].reshape(-1, features.shape[1])
         depth = torch.nan_to_num(out.depth[0, ..., 0].detach(), nan=0.0, posinf=0.0, neginf=0.0)
         return rendered, depth
 
@@ -218,7 +237,7 @@ class SemanticTrainer:
         view_index = state.next_view()
         view = self.views[view_index]
         rendered, depth = self.render(view, state.features)
-        projected = state.head(rendered)
+        projected = state.head(rendered[view.foreground])
         labels = view.labels
         if self.gsfl_on:
             result = self._gsfl(view, projected, depth, state.anchors, state.step)
@@ -239,6 +258,10 @@ class SemanticTrainer:
         else:
             targets = state.anchors[labels]
         loss = sad_loss(projected, targets)
+        if self.background_target is not None and view.background.numel():
+            pick = torch.randint(view.background.numel(), (self.scfg.background_samples,), device=self.device)
+            projected_bg = state.head(rendered[view.background[pick]])
+            loss = loss + self.scfg.background_weight * sad_loss(projected_bg, self.background_target.expand_as(projected_bg))
         state.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         state.optimizer.step()
@@ -261,7 +284,7 @@ class SemanticTrainer:
         report = TruthReport()
         for view in self.views:
             rendered, depth = self.render(view, state.features)
-            result = self._gsfl(view, state.head(rendered), depth, state.anchors, self.scfg.iterations - 1)
+            result = self._gsfl(view, state.head(rendered[view.foreground]), depth, state.anchors, self.scfg.iterations - 1)
             report.frames[view.camera.name] = count_truth(
                 view.labels.cpu().numpy(), result.labels.cpu().numpy(), view.true_ids, self.instance_of_label, result.refinement
             )
