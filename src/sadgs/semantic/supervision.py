@@ -1,8 +1,10 @@
 """What the semantic stage learns from: tracked masks turned into per-pixel anchor indices, and targets.
 
 Mask ids and anchor ids are matched here, once, with these rules:
-  - a mask id without an anchor (the tracker saw an object that no description names) is trained as
-    background: its pixels are left out of Ω (no loss, never a GSFL candidate). A warning lists the ids.
+  - a mask id without an anchor (the tracker saw an object that no description names) is treated as
+    background for SAD: its pixels are left out of Ω (no L_sad, never a GSFL candidate, never a relabel
+    target). They are not pulled to the background target either (only id 0 is), since they are objects
+    of unknown name rather than known background. A warning lists the ids.
   - an anchor id that no training mask contains has no pixels to supervise; it is dropped (with a
     warning) so that GSFL can never relabel a pixel to an object the tracker never saw.
   - a mask whose size is not its camera's, or a training view without a mask, is a one-line error.
@@ -86,7 +88,7 @@ def build_label_maps(masks: dict[str, np.ndarray], anchor_ids: list[int], source
     if unused:
         warn(f"{source}: anchors for track ids {unused} have no pixel in any training mask; ignored")
     if unanchored:
-        warn(f"{source}: mask ids {unanchored} have no anchor; their pixels are trained as background")
+        warn(f"{source}: mask ids {unanchored} have no anchor; their pixels are left out of Ω (background for SAD)")
     index_of = {track: i for i, track in enumerate(kept_ids)}
     labels: dict[str, np.ndarray] = {}
     for name, ids in masks.items():
