@@ -298,14 +298,15 @@ def demo_preset() -> PipelineConfig:
             cfg.geometry.densify, refine_start_iter=200, refine_stop_iter=1000, refine_every=100, reset_every=100_000
         ),
     )
-    # 800 one-view iterations (~15 epochs of the 52 training views) fit the 90 s budget of the cpu backend
-    # at 160×120; the GSFL schedule scales by fraction, and Δ_anc keeps the paper's 40 updates per run.
+    # 600 one-view iterations (~12 epochs of the 52 training views; ~110 ms each with the cpu backend at
+    # 160×120 on 2 cores, estimated from single-thread CPU time) fit the ~90 s budget; the loss has levelled
+    # off by then. The GSFL schedule scales by fraction; Δ_anc = 15 keeps the paper's 40 updates per run.
     cfg.semantic = dataclasses.replace(
         cfg.semantic,
-        iterations=800,
+        iterations=600,
         checkpoint_every=200,
         lr_features=1e-2,
-        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=20),
+        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15),
     )
     return cfg
 
