@@ -21,6 +21,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "priors": ("sadgs.priors.commands:PriorsCommand", "2D priors: tracked masks, VLM descriptions, consensus anchors"),
     "query": ("sadgs.query.commands:QueryCommand", "query a trained semantic field with a text: relevancy maps, masks, localization"),
     "export": ("sadgs.query.commands:ExportCommand", "write the Gaussians a text query selects as a standard 3DGS PLY"),
+    "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
+    "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),
+    "synth": ("sadgs.scene.synthetic.command:SynthCommand", "write a synthetic tabletop scene with ground truth and noisy priors"),
+    "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
+    "query": ("sadgs.query.commands:QueryCommand", "query a trained semantic field with a text: relevancy maps, masks, localization"),
+    "export": ("sadgs.query.commands:ExportCommand", "write the Gaussians a text query selects as a standard 3DGS PLY"),
+    "priors": ("sadgs.priors.commands:PriorsCommand", "2D priors: tracked masks, VLM descriptions, consensus anchors"),
     "eval-maps": ("sadgs.evaluation.commands:EvalMapsCommand", "score saved relevancy maps with a published protocol (lerf-ovs, 3d-ovs, ...)"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
