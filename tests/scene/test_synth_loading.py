@@ -11,7 +11,7 @@ from sadgs.evaluation.labels import read_lerf_labels
 from sadgs.priors.formats import read_track_mask
 from sadgs.scene import load_image, load_scene
 from sadgs.scene.inspect import describe_scene
-from sadgs.scene.synthetic.contours import largest_component
+from sadgs.scene.synthetic.contours import largest_component, upscale_mask
 from sadgs.scene.synthetic.views import orbit_cameras
 
 
@@ -46,4 +46,5 @@ def test_lerf_reader_gets_back_the_visible_objects(tmp_path_factory):
         ids = read_track_mask(out / "ground_truth" / "ids" / f"frame_{frame.index + 1:05d}.png")
         for category, label in frame.categories.items():
             visible = ids == queries.index(category) + 1
-            assert (label.mask == ndimage.binary_fill_holes(largest_component(visible))).all()
+            upscaled = upscale_mask(visible, spec.labels.scale)
+            assert (label.mask == ndimage.binary_fill_holes(largest_component(upscaled))).all()

@@ -11,6 +11,7 @@ import pytest
 import yaml
 from PIL import Image, ImageDraw
 from scipy import ndimage
+
 from synth_fixtures import small_scene, small_spec, small_spec_dict, tree_hashes
 
 from sadgs.errors import SadgsError
@@ -62,21 +63,29 @@ def test_layout_and_names(tmp_path):
 
 
 def test_lerf_labels_match_the_exact_ids(tmp_path_factory):
+    from sadgs.scene.synthetic.contours import upscale_mask
+
     spec, out = small_scene(tmp_path_factory)
+    scale = spec.labels.scale
     queries = [o.query for o in spec.objects]
     checked = 0
     for index in range(0, spec.orbit.views, 5):
         label = json.loads((out / "label" / spec.scene / f"frame_{index + 1:05d}.json").read_text())
-        assert label["info"] == {"name": f"frame_{index + 1:05d}.jpg", "height": spec.image.height, "width": spec.image.width}
+        assert label["info"] == {
+            "name": f"frame_{index + 1:05d}.jpg",
+            "height": spec.image.height * scale,
+            "width": spec.image.width * scale,
+        }
         ids = read_track_mask(out / "ground_truth/ids" / f"frame_{index + 1:05d}.png")
         present = {queries[k - 1] for k in np.unique(ids) if k > 0 and (ids == k).sum() >= spec.labels.min_area_px}
         assert {o["category"] for o in label["objects"]} == present
         for obj in label["objects"]:
             k = queries.index(obj["category"]) + 1
             mask = ids == k
+            mask = upscale_mask(mask, scale)
             rows, cols = np.nonzero(mask)
             assert obj["bbox"] == [cols.min(), rows.min(), cols.max(), rows.max()]
-            img = Image.new("L", (spec.image.width, spec.image.height), 0)
+            img = Image.new("L", (spec.image.width * scale, spec.image.height * scale), 0)
             poly = [tuple(p) for p in obj["segmentation"]]
             if len(poly) > 1:
                 ImageDraw.Draw(img).polygon(poly, fill=1, outline=1)
@@ -173,3 +182,4 @@ def test_cli_writes_a_scene_and_reports_errors_in_one_line(tmp_path):
     assert "wrote" in result.stdout and (out / "synth.json").is_file()
     again = subprocess.run(cmd, capture_output=True, text=True)
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--overwrite" in again.stderr
+

@@ -79,3 +79,9 @@ def mask_polygon_and_bbox(mask: np.ndarray) -> tuple[list[tuple[int, int]], tupl
     rows, cols = np.nonzero(mask)
     bbox = (int(cols.min()), int(rows.min()), int(cols.max()), int(rows.max()))
     return drop_collinear(outer_contour(largest_component(mask))), bbox
+
+
+
+def upscale_mask(mask: np.ndarray, scale: int) -> np.ndarray:
+    """Nearest-neighbour upscaling: pixel (r, c) becomes the block [s·r, s·r+s) × [s·c, s·c+s)."""
+    return mask if scale == 1 else np.kron(mask, np.ones((scale, scale), dtype=bool))

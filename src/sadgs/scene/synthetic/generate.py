@@ -30,7 +30,7 @@ from sadgs.evaluation.labels import label_object, write_lerf_label
 from sadgs.io import write_json, write_text
 from sadgs.priors.formats import write_descriptions, write_track_mask
 from sadgs.scene.colmap_text import write_colmap_text
-from sadgs.scene.synthetic.contours import mask_polygon_and_bbox
+from sadgs.scene.synthetic.contours import mask_polygon_and_bbox, upscale_mask
 from sadgs.scene.synthetic.describe import describe_tracks
 from sadgs.scene.synthetic.geometry import build_primitives
 from sadgs.scene.synthetic.sparse import sample_sparse_points
@@ -174,17 +174,20 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
     )
     write_colmap_text(tmp / "sparse" / "0", cameras, points, colors, tracks3d)
 
+    scale = spec.labels.scale
     for index, (camera, ids, rgb8) in enumerate(zip(cameras, gt_ids, images)):
         objects = []
         for k, obj in enumerate(spec.objects, start=1):
             mask = ids == k
             if mask.sum() < spec.labels.min_area_px:
                 continue
-            polygon, bbox = mask_polygon_and_bbox(mask)
-            objects.append(label_object(obj.query, polygon, bbox))
+            objects.append(label_object(obj.query, *mask_polygon_and_bbox(upscale_mask(mask, scale))))
         label_name = f"frame_{index + 1:05d}"
-        write_lerf_label(tmp / "label" / spec.scene / f"{label_name}.json", f"{label_name}.jpg", camera.height, camera.width, objects)
-        Image.fromarray(rgb8).save(tmp / "label" / spec.scene / f"{label_name}.jpg", quality=95)
+        write_lerf_label(
+            tmp / "label" / spec.scene / f"{label_name}.json", f"{label_name}.jpg", camera.height * scale, camera.width * scale, objects
+        )
+        label_rgb = Image.fromarray(rgb8).resize((camera.width * scale, camera.height * scale), Image.NEAREST)
+        label_rgb.save(tmp / "label" / spec.scene / f"{label_name}.jpg", quality=95)
 
     tracker = simulate_tracker(spec, gt_ids, seed)
     for stem, mask in zip(stems, tracker.masks):

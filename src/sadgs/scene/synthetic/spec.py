@@ -143,6 +143,11 @@ class SparseSpec:
 class LabelSpec:
     min_area_px: int = 16
     """An object enters a frame's LERF label only with at least this many visible pixels."""
+    scale: int = 1
+    """Labels are written at `scale`× the image resolution (each object's mask upscaled nearest-neighbour,
+    then traced). The LERF-OVS protocol filters with fixed 30×30 and 7×7 pixel
+    windows, sized for its ~1000×730 frames; at 160×120 a 30-px window spans a quarter of the image, so
+    the default spec writes its labels at 4× (640×480) and `sadgs eval` renders at the label size."""
 
 
 @dataclass
@@ -347,6 +352,8 @@ def _validate(spec: SceneSpec) -> None:
             raise ValueError(f"descriptions.outlier_kinds: unknown {kind!r} (use {', '.join(OUTLIER_KINDS)})")
     if spec.descriptions.views_per_track < 1:
         raise ValueError("descriptions.views_per_track: must be >= 1")
+    if spec.labels.scale < 1:
+        raise ValueError("labels.scale: must be >= 1")
 
 
 def _validate_texture(tex: TextureSpec, where: str) -> None:

@@ -12,7 +12,7 @@ table:
   size: [3.0, 3.0, 0.05]
   texture: {kind: wood, color: [0.6, 0.4, 0.22], color2: [0.42, 0.25, 0.12], period: 0.08, amount: 0.15}
 sparse: {points: 4000, min_track: 2}
-labels: {min_area_px: 16}
+labels: {min_area_px: 16, scale: 4}
 
 objects:
   - name: plate
