@@ -144,8 +144,9 @@ class SemanticConfig:
     lr_features: float = 2.5e-3
     lr_head: float = 1e-3
     init_feature_std: float = 0.1
-    background_weight: float = 1.0
-    """Weight of a background term added to L_sad (0 = the paper's loss exactly). The paper supervises only
+    background_weight: float = 0.0
+    """Weight of a background term added to L_sad (0, the `paper` default, = the paper's loss exactly; the
+    `demo` preset uses 1). The paper supervises only
     the foreground Ω, which leaves the features of the table, walls and sky untrained, so a text query lights
     them up (on the demo scene 80% of the table passed relevancy > 0.5 for "red mug"). The term applies the
     same L2 + ½(1−cos) distance, over the tracker's background pixels (id 0), to the normalised mean of the
@@ -321,7 +322,13 @@ def demo_preset() -> PipelineConfig:
         checkpoint_every=200,
         lr_features=1e-2,
         gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15),
+        background_weight=1.0,
     )
+    # T = 0.1 is calibrated for CLIP, whose text embeddings all lie within cos ~0.7-0.9 of each other, so
+    # query-vs-canonical margins are ~0.1. MiniLM's space is wider (canonical phrases at cos ~0.3 from object
+    # names), so at T = 0.1 every object saturates the pairwise softmax. The `sadgs eval --sweep` on the
+    # demo scene's *training* views picks T = 1 (LERF-OVS mIoU 61.9% vs 57.4% at 0.1, threshold 0.4).
+    cfg.query = dataclasses.replace(cfg.query, temperature=1.0)
     return cfg
 
 

@@ -1,0 +1,27 @@
+"""The presets: `paper` is the paper's method and numbers; `demo` only departs where documented."""
+
+from sadgs.config import PipelineConfig, demo_preset, from_dict, paper_preset, to_dict
+
+
+def test_paper_preset_has_the_papers_schedule_and_loss():
+    cfg = paper_preset()
+    assert cfg.geometry.iterations == 30_000 and cfg.semantic.iterations == 20_000
+    assert cfg.semantic.feature_dim == 16 and cfg.semantic.hidden_dim == 128
+    assert cfg.semantic.background_weight == 0.0  # L_sad over the foreground only, exactly as the paper
+    g = cfg.semantic.gsfl
+    assert (g.depth_lambda, g.tau_conf_start, g.tau_conf_end, g.tau_acc, g.margin) == (0.1, 0.50, 0.65, 0.60, 0.05)
+    assert (g.anchor_every, g.anchor_momentum) == (500, 0.999)
+    assert g.warmup_fraction * cfg.semantic.iterations == 5000 and g.ramp_fraction * cfg.semantic.iterations == 10_000
+    assert cfg.query.temperature == 0.1 and cfg.query.canonical_phrases == ("object", "things", "stuff", "texture")
+
+
+def test_demo_preset_departures_are_the_documented_ones():
+    demo, paper = demo_preset(), paper_preset()
+    assert demo.semantic.background_weight == 1.0
+    assert demo.query.temperature == 1.0
+    assert demo.geometry.iterations < paper.geometry.iterations and demo.semantic.iterations < paper.semantic.iterations
+
+
+def test_config_round_trips_through_json_dicts():
+    cfg = demo_preset()
+    assert from_dict(PipelineConfig, to_dict(cfg)) == cfg
