@@ -139,7 +139,13 @@ def rasterize(
     if chosen == "gsplat":
         chosen = "torch"  # nothing to draw; gsplat's kernels are not needed for the background
 
-    proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    native_projection = chosen == "cpu" and not (viewmats.requires_grad or Ks.requires_grad)
+    if native_projection:
+        from . import cpu_backend
+
+        proj = cpu_backend.project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    else:
+        proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
     if sh_degree is not None:
         dirs = means[None, :, :] - camera_centres(viewmats)[:, None, :]
         coeffs = values if values.ndim == 4 else values[None].expand(n_cameras, -1, -1, -1)

@@ -1,8 +1,8 @@
 """The native CPU backend: `csrc/rasterize_cpu.cpp` (C++17 + OpenMP), compiled on first use and cached.
 
-Projection and SH stay in PyTorch (autograd); the extension does tile binning, per-tile depth sort, blending
-and its hand-written backward. The build goes to `$SADGS_CACHE/extensions` (default
-`~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
+The extension does the EWA projection (forward and hand-written backward, parallel over Gaussians), tile
+binning, per-tile depth sort, blending and its hand-written backward; SH evaluation stays in PyTorch. The build
+goes to `$SADGS_CACHE/extensions` (default `~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
 kernel or torch rebuilds. Without a working compiler, `available()` is False after one warning and
 `rasterize` falls back to the `torch` backend.
 """
@@ -19,6 +19,8 @@ from types import ModuleType
 from typing import Any, Optional
 
 import torch
+
+from .projection import Projection
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
 CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
@@ -64,6 +66,42 @@ def _extension() -> Optional[ModuleType]:
 def available() -> bool:
     """Whether the native extension is built (building it now if needed)."""
     return _extension() is not None
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, means, quats, scales, opacities, viewmats, Ks, width: int, height: int, near: float, far: float,
+                eps2d: float):  # type: ignore[override]
+        ext = _extension()
+        inputs = [t.detach().contiguous() for t in (means, quats, scales, opacities, viewmats, Ks)]
+        means2d, conics, depths, radii, valid = ext.project_forward(*inputs, width, height, near, far, eps2d)
+        ctx.save_for_backward(*inputs[:3], *inputs[4:], valid)
+        ctx.settings = (width, height, near, far, eps2d)
+        ctx.mark_non_differentiable(radii)
+        return means2d, conics, depths, radii
+
+    @staticmethod
+    def backward(ctx: Any, grad_means2d, grad_conics, grad_depths, _grad_radii):  # type: ignore[override]
+        means, quats, scales, viewmats, Ks, valid = ctx.saved_tensors
+        shape = valid.shape
+        grad_means2d = torch.zeros(shape + (2,), dtype=means.dtype) if grad_means2d is None else grad_means2d
+        grad_conics = torch.zeros(shape + (3,), dtype=means.dtype) if grad_conics is None else grad_conics
+        grad_depths = torch.zeros(shape, dtype=means.dtype) if grad_depths is None else grad_depths
+        grads = _extension().project_backward(
+            means, quats, scales, viewmats, Ks, valid, grad_means2d, grad_conics, grad_depths, *ctx.settings
+        )
+        return (*grads, None, None, None, None, None, None, None, None)
+
+
+def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
+            viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, near_plane: float = 0.01,
+            far_plane: float = 1e10, eps2d: float = 0.3) -> Projection:
+    """`projection.project` in the native extension with a hand-written backward (to means, quats, scales;
+    not to the cameras, so it is only used when `viewmats` and `Ks` need no gradient)."""
+    means2d, conics, depths, radii = _Project.apply(
+        means, quats, scales, opacities, viewmats, Ks, int(width), int(height), float(near_plane), float(far_plane), float(eps2d)
+    )
+    return Projection(means2d=means2d, conics=conics, depths=depths, radii=radii)
 
 
 class _Composite(torch.autograd.Function):

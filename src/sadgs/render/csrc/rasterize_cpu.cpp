@@ -482,10 +482,294 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
     return {g_mean, g_conic, g_opac, g_value};
 }
 
+
+// ---- EWA projection (the same formulas, in the same order, as projection.py) ----
+
+// Per-camera constants of the pinhole projection.
+template <typename scalar_t>
+struct PinholeCamera {
+    scalar_t rot[9], trans[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg;
+
+    PinholeCamera(const scalar_t* viewmat, const scalar_t* K, int64_t width, int64_t height) {
+        for (int r = 0; r < 3; ++r) {
+            for (int k = 0; k < 3; ++k) rot[3 * r + k] = viewmat[4 * r + k];
+            trans[r] = viewmat[4 * r + 3];
+        }
+        fx = K[0], fy = K[4], cx = K[2], cy = K[5];
+        const scalar_t tan_fovx = scalar_t(0.5 * double(width)) / fx, tan_fovy = scalar_t(0.5 * double(height)) / fy;
+        lim_x_pos = (scalar_t(width) - cx) / fx + scalar_t(0.3) * tan_fovx;
+        lim_x_neg = cx / fx + scalar_t(0.3) * tan_fovx;
+        lim_y_pos = (scalar_t(height) - cy) / fy + scalar_t(0.3) * tan_fovy;
+        lim_y_neg = cy / fy + scalar_t(0.3) * tan_fovy;
+    }
+};
+
+// Normalised quaternion (w, x, y, z), F.normalize's rule: q / max(|q|, 1e-12).
+template <typename scalar_t>
+inline void normalised_quat(const scalar_t* q, scalar_t* out, scalar_t& norm) {
+    norm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    const scalar_t d = std::max(norm, scalar_t(1e-12));
+    for (int k = 0; k < 4; ++k) out[k] = q[k] / d;
+}
+
+template <typename scalar_t>
+inline void rotmat(const scalar_t* q, scalar_t* R) {
+    const scalar_t w = q[0], x = q[1], y = q[2], z = q[3];
+    R[0] = 1 - 2 * (y * y + z * z), R[1] = 2 * (x * y - w * z), R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z), R[4] = 1 - 2 * (x * x + z * z), R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y), R[7] = 2 * (y * z + w * x), R[8] = 1 - 2 * (x * x + y * y);
+}
+
+// Everything the projection of one Gaussian into one camera computes, kept for the backward.
+template <typename scalar_t>
+struct ProjectedGaussian {
+    scalar_t mc[3];          // camera-space mean
+    scalar_t r[9];           // rows of M = R_view R_q S
+    scalar_t s00, s01, s02, s11, s12, s22;
+    scalar_t z_safe, rz, u, v, clamped_u, clamped_v, tx, ty, j00, j11, j02, j12, a, b, c, det;
+    bool in_depth;
+
+    ProjectedGaussian(const PinholeCamera<scalar_t>& cam, const scalar_t* mean, const scalar_t* m_world, scalar_t near,
+                      scalar_t far, scalar_t eps2d) {
+        for (int i = 0; i < 3; ++i) {
+            mc[i] = cam.rot[3 * i] * mean[0] + cam.rot[3 * i + 1] * mean[1] + cam.rot[3 * i + 2] * mean[2] + cam.trans[i];
+            for (int k = 0; k < 3; ++k)
+                r[3 * i + k] = cam.rot[3 * i] * m_world[k] + cam.rot[3 * i + 1] * m_world[3 + k] + cam.rot[3 * i + 2] * m_world[6 + k];
+        }
+        const scalar_t* r0 = r;
+        const scalar_t* r1 = r + 3;
+        const scalar_t* r2 = r + 6;
+        s00 = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2];
+        s01 = r0[0] * r1[0] + r0[1] * r1[1] + r0[2] * r1[2];
+        s02 = r0[0] * r2[0] + r0[1] * r2[1] + r0[2] * r2[2];
+        s11 = r1[0] * r1[0] + r1[1] * r1[1] + r1[2] * r1[2];
+        s12 = r1[0] * r2[0] + r1[1] * r2[1] + r1[2] * r2[2];
+        s22 = r2[0] * r2[0] + r2[1] * r2[1] + r2[2] * r2[2];
+        const scalar_t x = mc[0], y = mc[1], z = mc[2];
+        in_depth = z >= near && z <= far;
+        z_safe = in_depth ? z : scalar_t(1);
+        rz = scalar_t(1) / z_safe;
+        u = x * rz, v = y * rz;
+        clamped_u = std::min(cam.lim_x_pos, std::max(-cam.lim_x_neg, u));
+        clamped_v = std::min(cam.lim_y_pos, std::max(-cam.lim_y_neg, v));
+        tx = z_safe * clamped_u, ty = z_safe * clamped_v;
+        j00 = cam.fx * rz, j11 = cam.fy * rz;
+        j02 = -cam.fx * tx * rz * rz, j12 = -cam.fy * ty * rz * rz;
+        a = j00 * j00 * s00 + 2 * j00 * j02 * s02 + j02 * j02 * s22 + eps2d;
+        b = j00 * j11 * s01 + j00 * j12 * s02 + j02 * j11 * s12 + j02 * j12 * s22;
+        c = j11 * j11 * s11 + 2 * j11 * j12 * s12 + j12 * j12 * s22 + eps2d;
+        det = a * c - b * b;
+    }
+};
+
+// d min(hi, max(lo, u)) / du with torch's tie rule (half the gradient to each side of an equality).
+template <typename scalar_t>
+inline scalar_t clamp_grad(scalar_t u, scalar_t lo, scalar_t hi) {
+    const scalar_t inner = u > lo ? scalar_t(1) : (u == lo ? scalar_t(0.5) : scalar_t(0));
+    const scalar_t m = std::max(lo, u);
+    const scalar_t outer = m < hi ? scalar_t(1) : (m == hi ? scalar_t(0.5) : scalar_t(0));
+    return inner * outer;
+}
+
+template <typename scalar_t>
+inline void world_factor(const scalar_t* quat, const scalar_t* scale, scalar_t* m_world) {
+    scalar_t qn[4], norm;
+    normalised_quat(quat, qn, norm);
+    rotmat(qn, m_world);
+    for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 3; ++k) m_world[3 * i + k] *= scale[k];
+}
+
+// Returns (means2d (C,N,2), conics (C,N,3), depths (C,N), radii (C,N,2) int32, valid (C,N) bool).
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                           torch::Tensor opacities, torch::Tensor viewmats, torch::Tensor Ks,
+                                           int64_t width, int64_t height, double near_plane, double far_plane,
+                                           double eps2d) {
+    means = means.contiguous(), quats = quats.contiguous(), scales = scales.contiguous();
+    opacities = opacities.contiguous(), viewmats = viewmats.contiguous(), Ks = Ks.contiguous();
+    const int64_t C = viewmats.size(0), N = means.size(0);
+    auto options = means.options();
+    auto means2d = torch::empty({C, N, 2}, options), conics = torch::empty({C, N, 3}, options);
+    auto depths = torch::empty({C, N}, options);
+    auto radii = torch::empty({C, N, 2}, torch::kInt32), valid = torch::empty({C, N}, torch::kBool);
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "project_forward", [&] {
+        const scalar_t* mean = means.data_ptr<scalar_t>();
+        const scalar_t* quat = quats.data_ptr<scalar_t>();
+        const scalar_t* scale = scales.data_ptr<scalar_t>();
+        const scalar_t* opac = opacities.data_ptr<scalar_t>();
+        scalar_t* out_mean = means2d.data_ptr<scalar_t>();
+        scalar_t* out_conic = conics.data_ptr<scalar_t>();
+        scalar_t* out_depth = depths.data_ptr<scalar_t>();
+        int32_t* out_radius = radii.data_ptr<int32_t>();
+        bool* out_valid = valid.data_ptr<bool>();
+        std::vector<PinholeCamera<scalar_t>> cams;
+        for (int64_t c = 0; c < C; ++c)
+            cams.emplace_back(viewmats.data_ptr<scalar_t>() + 16 * c, Ks.data_ptr<scalar_t>() + 9 * c, width, height);
+        const scalar_t near = scalar_t(near_plane), far = scalar_t(far_plane), eps = scalar_t(eps2d);
+        const scalar_t threshold = scalar_t(kAlphaThreshold), max_extend = scalar_t(3.33);
+        const int threads = at::get_num_threads();  // pragmas inside the dispatch macro are written as _Pragma
+        _Pragma("omp parallel for schedule(static) num_threads(threads)")
+        for (int64_t g = 0; g < N; ++g) {
+            scalar_t m_world[9];
+            world_factor(quat + 4 * g, scale + 3 * g, m_world);
+            const scalar_t o = opac[g];
+            // gsplat's opacity-aware extend, in projection.py's operation order
+            const scalar_t extend =
+                std::min(std::sqrt(scalar_t(2) * std::log(std::max(o, threshold) / threshold)), max_extend);
+            for (int64_t c = 0; c < C; ++c) {
+                const PinholeCamera<scalar_t>& cam = cams[c];
+                const ProjectedGaussian<scalar_t> p(cam, mean + 3 * g, m_world, near, far, eps);
+                const int64_t i = c * N + g;
+                const scalar_t mx = cam.fx * p.mc[0] * p.rz + cam.cx, my = cam.fy * p.mc[1] * p.rz + cam.cy;
+                out_depth[i] = p.mc[2];
+                bool ok = p.in_depth && p.det > 0 && std::isfinite(p.det) && std::isfinite(mx) && std::isfinite(my) &&
+                          o >= threshold;
+                scalar_t rx = std::ceil(extend * std::sqrt(std::max(p.a, scalar_t(0))));
+                scalar_t ry = std::ceil(extend * std::sqrt(std::max(p.c, scalar_t(0))));
+                ok = ok && (mx + rx > 0) && (mx - rx < scalar_t(width)) && (my + ry > 0) && (my - ry < scalar_t(height));
+                out_valid[i] = ok;
+                if (ok) {
+                    auto finite = [](scalar_t v) { return std::isnan(v) ? scalar_t(0) : std::min(v, scalar_t(1 << 30)); };
+                    out_radius[2 * i] = int32_t(finite(rx)), out_radius[2 * i + 1] = int32_t(finite(ry));
+                    out_mean[2 * i] = mx, out_mean[2 * i + 1] = my;
+                    out_conic[3 * i] = p.c / p.det, out_conic[3 * i + 1] = -p.b / p.det, out_conic[3 * i + 2] = p.a / p.det;
+                } else {
+                    out_radius[2 * i] = out_radius[2 * i + 1] = 0;
+                    out_mean[2 * i] = out_mean[2 * i + 1] = 0;
+                    out_conic[3 * i] = out_conic[3 * i + 1] = out_conic[3 * i + 2] = 0;
+                }
+            }
+        }
+    });
+    return {means2d, conics, depths, radii, valid};
+}
+
+// Gradients w.r.t. (means (N,3), quats (N,4), scales (N,3)) from those w.r.t. means2d, conics and depths,
+// summed over the cameras; parallel over Gaussians, so no two threads write the same gradient.
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
+                                            torch::Tensor viewmats, torch::Tensor Ks, torch::Tensor valid,
+                                            torch::Tensor grad_means2d, torch::Tensor grad_conics,
+                                            torch::Tensor grad_depths, int64_t width, int64_t height,
+                                            double near_plane, double far_plane, double eps2d) {
+    means = means.contiguous(), quats = quats.contiguous(), scales = scales.contiguous();
+    viewmats = viewmats.contiguous(), Ks = Ks.contiguous(), valid = valid.contiguous();
+    grad_means2d = grad_means2d.contiguous(), grad_conics = grad_conics.contiguous();
+    grad_depths = grad_depths.contiguous();
+    const int64_t C = viewmats.size(0), N = means.size(0);
+    auto g_means = torch::empty_like(means), g_quats = torch::empty_like(quats), g_scales = torch::empty_like(scales);
+    AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "project_backward", [&] {
+        const scalar_t* mean = means.data_ptr<scalar_t>();
+        const scalar_t* quat = quats.data_ptr<scalar_t>();
+        const scalar_t* scale = scales.data_ptr<scalar_t>();
+        const bool* is_valid = valid.data_ptr<bool>();
+        const scalar_t* gm2 = grad_means2d.data_ptr<scalar_t>();
+        const scalar_t* gcon = grad_conics.data_ptr<scalar_t>();
+        const scalar_t* gdep = grad_depths.data_ptr<scalar_t>();
+        scalar_t* out_gm = g_means.data_ptr<scalar_t>();
+        scalar_t* out_gq = g_quats.data_ptr<scalar_t>();
+        scalar_t* out_gs = g_scales.data_ptr<scalar_t>();
+        std::vector<PinholeCamera<scalar_t>> cams;
+        for (int64_t c = 0; c < C; ++c)
+            cams.emplace_back(viewmats.data_ptr<scalar_t>() + 16 * c, Ks.data_ptr<scalar_t>() + 9 * c, width, height);
+        const scalar_t near = scalar_t(near_plane), far = scalar_t(far_plane), eps = scalar_t(eps2d);
+        const int threads = at::get_num_threads();
+        _Pragma("omp parallel for schedule(static) num_threads(threads)")
+        for (int64_t g = 0; g < N; ++g) {
+            scalar_t qn[4], norm, R[9], m_world[9];
+            normalised_quat(quat + 4 * g, qn, norm);
+            rotmat(qn, R);
+            const scalar_t* s = scale + 3 * g;
+            for (int i = 0; i < 3; ++i)
+                for (int k = 0; k < 3; ++k) m_world[3 * i + k] = R[3 * i + k] * s[k];
+            scalar_t g_mean[3] = {0, 0, 0}, g_mw[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+            for (int64_t c = 0; c < C; ++c) {
+                const int64_t i = c * N + g;
+                const PinholeCamera<scalar_t>& cam = cams[c];
+                scalar_t g_mc[3] = {0, 0, 0};
+                g_mc[2] = gdep[i];  // depths = camera-space z, for every Gaussian
+                if (is_valid[i]) {
+                    const ProjectedGaussian<scalar_t> p(cam, mean + 3 * g, m_world, near, far, eps);
+                    // conics (c, -b, a) / det
+                    const scalar_t g0 = gcon[3 * i], g1 = gcon[3 * i + 1], g2 = gcon[3 * i + 2];
+                    const scalar_t inv_det = scalar_t(1) / p.det;
+                    const scalar_t g_det = -(g0 * p.c - g1 * p.b + g2 * p.a) * inv_det * inv_det;
+                    const scalar_t ga = g2 * inv_det + g_det * p.c;
+                    const scalar_t gb = -g1 * inv_det - 2 * g_det * p.b;
+                    const scalar_t gc = g0 * inv_det + g_det * p.a;
+                    // a, b, c -> J and Σ_cam
+                    const scalar_t j00 = p.j00, j11 = p.j11, j02 = p.j02, j12 = p.j12;
+                    const scalar_t g_j00 = ga * (2 * j00 * p.s00 + 2 * j02 * p.s02) + gb * (j11 * p.s01 + j12 * p.s02);
+                    const scalar_t g_j02 = ga * (2 * j00 * p.s02 + 2 * j02 * p.s22) + gb * (j11 * p.s12 + j12 * p.s22);
+                    const scalar_t g_j11 = gb * (j00 * p.s01 + j02 * p.s12) + gc * (2 * j11 * p.s11 + 2 * j12 * p.s12);
+                    const scalar_t g_j12 = gb * (j00 * p.s02 + j02 * p.s22) + gc * (2 * j11 * p.s12 + 2 * j12 * p.s22);
+                    const scalar_t g_s00 = ga * j00 * j00, g_s11 = gc * j11 * j11;
+                    const scalar_t g_s01 = gb * j00 * j11;
+                    const scalar_t g_s02 = ga * 2 * j00 * j02 + gb * j00 * j12;
+                    const scalar_t g_s12 = gb * j02 * j11 + gc * 2 * j11 * j12;
+                    const scalar_t g_s22 = ga * j02 * j02 + gb * j02 * j12 + gc * j12 * j12;
+                    // J -> rz, tx, ty; means2d -> x, y, rz
+                    const scalar_t rz = p.rz, rz2 = p.rz * p.rz;
+                    const scalar_t gmx = gm2[2 * i], gmy = gm2[2 * i + 1];
+                    scalar_t g_rz = cam.fx * g_j00 + cam.fy * g_j11 - 2 * cam.fx * p.tx * rz * g_j02 -
+                                    2 * cam.fy * p.ty * rz * g_j12 + gmx * cam.fx * p.mc[0] + gmy * cam.fy * p.mc[1];
+                    const scalar_t g_tx = -cam.fx * rz2 * g_j02, g_ty = -cam.fy * rz2 * g_j12;
+                    const scalar_t x = p.mc[0], y = p.mc[1];
+                    // tx = z_safe · clamp(u), u = x · rz
+                    scalar_t g_zsafe = p.clamped_u * g_tx + p.clamped_v * g_ty;
+                    const scalar_t g_u = p.z_safe * g_tx * clamp_grad(p.u, -cam.lim_x_neg, cam.lim_x_pos);
+                    const scalar_t g_v = p.z_safe * g_ty * clamp_grad(p.v, -cam.lim_y_neg, cam.lim_y_pos);
+                    g_mc[0] += gmx * cam.fx * rz + g_u * rz;
+                    g_mc[1] += gmy * cam.fy * rz + g_v * rz;
+                    g_rz += g_u * x + g_v * y;
+                    g_zsafe += -rz2 * g_rz;
+                    if (p.in_depth) g_mc[2] += g_zsafe;
+                    // Σ_cam = r rᵀ -> rows of M_cam -> M_world = R_viewᵀ g
+                    const scalar_t* r0 = p.r;
+                    const scalar_t* r1 = p.r + 3;
+                    const scalar_t* r2 = p.r + 6;
+                    scalar_t g_r[9];
+                    for (int k = 0; k < 3; ++k) {
+                        g_r[k] = 2 * g_s00 * r0[k] + g_s01 * r1[k] + g_s02 * r2[k];
+                        g_r[3 + k] = g_s01 * r0[k] + 2 * g_s11 * r1[k] + g_s12 * r2[k];
+                        g_r[6 + k] = g_s02 * r0[k] + g_s12 * r1[k] + 2 * g_s22 * r2[k];
+                    }
+                    for (int j = 0; j < 3; ++j)
+                        for (int k = 0; k < 3; ++k)
+                            g_mw[3 * j + k] += cam.rot[j] * g_r[k] + cam.rot[3 + j] * g_r[3 + k] + cam.rot[6 + j] * g_r[6 + k];
+                }
+                for (int j = 0; j < 3; ++j)
+                    g_mean[j] += cam.rot[j] * g_mc[0] + cam.rot[3 + j] * g_mc[1] + cam.rot[6 + j] * g_mc[2];
+            }
+            scalar_t gR[9];
+            for (int k = 0; k < 3; ++k) {
+                out_gs[3 * g + k] = g_mw[k] * R[k] + g_mw[3 + k] * R[3 + k] + g_mw[6 + k] * R[6 + k];
+                for (int i = 0; i < 3; ++i) gR[3 * i + k] = g_mw[3 * i + k] * s[k];
+            }
+            for (int j = 0; j < 3; ++j) out_gm[3 * g + j] = g_mean[j];
+            const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+            scalar_t gq[4];
+            gq[0] = 2 * (-z * gR[1] + y * gR[2] + z * gR[3] - x * gR[5] - y * gR[6] + x * gR[7]);
+            gq[1] = 2 * (y * gR[1] + z * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + z * gR[6] + w * gR[7] - 2 * x * gR[8]);
+            gq[2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + z * gR[5] - w * gR[6] + z * gR[7] - 2 * y * gR[8]);
+            gq[3] = 2 * (-2 * z * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * z * gR[4] + y * gR[5] + x * gR[6] + y * gR[7]);
+            // through q / max(|q|, eps)
+            if (norm > scalar_t(1e-12)) {
+                const scalar_t dot = qn[0] * gq[0] + qn[1] * gq[1] + qn[2] * gq[2] + qn[3] * gq[3];
+                for (int k = 0; k < 4; ++k) out_gq[4 * g + k] = (gq[k] - qn[k] * dot) / norm;
+            } else {
+                for (int k = 0; k < 4; ++k) out_gq[4 * g + k] = gq[k] / scalar_t(1e-12);
+            }
+        }
+    });
+    return {g_means, g_quats, g_scales};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     m.def("bin_gaussians", &bin_gaussians, "Tile lists of Gaussians, depth-sorted per tile");
     m.def("composite_forward", &composite_forward, "Front-to-back blending per tile");
     m.def("composite_backward", &composite_backward, "Back-to-front gradient of the blending");
+    m.def("project_forward", &project_forward, "EWA projection of 3D Gaussians into pinhole cameras");
+    m.def("project_backward", &project_backward, "Gradient of the EWA projection");
 }
