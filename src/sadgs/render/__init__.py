@@ -157,13 +157,13 @@ def rasterize(
     if chosen == "cpu":
         from . import cpu_backend
 
-        rendered, alpha = cpu_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
+        colors, depth_sum, alpha = cpu_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
     else:
         rendered, alpha = torch_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
-    colors = rendered[..., :-1]
+        colors, depth_sum = rendered[..., :-1], rendered[..., -1:]
     if backgrounds is not None:
         colors = colors + backgrounds[:, None, None, :] * (1.0 - alpha)
-    depth = rendered[..., -1:] / alpha.clamp_min(1e-10)
+    depth = depth_sum / alpha.clamp_min(1e-10)
     meta = {
         "means2d": proj.means2d,
         "radii": proj.radii,

@@ -113,13 +113,18 @@ class _Composite(torch.autograd.Function):
         rendered, transmittance, last, _ = ext.composite_forward(means2d, conics, opacities, values, offsets, ids, width, height)
         ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, transmittance, last)
         ctx.size = (width, height)
-        return rendered, (1.0 - transmittance)[..., None]
+        # The depth channel is returned on its own: slicing it off outside would cost two zero-filled
+        # image-sized gradients (slice backward) and their sum in every backward.
+        return rendered[..., :-1], rendered[..., -1:], (1.0 - transmittance)[..., None]
 
     @staticmethod
-    def backward(ctx: Any, grad_rendered, grad_alpha):  # type: ignore[override]
+    def backward(ctx: Any, grad_leading, grad_last, grad_alpha):  # type: ignore[override]
         means2d, conics, opacities, values, offsets, ids, transmittance, last = ctx.saved_tensors
-        if grad_rendered is None:
-            grad_rendered = torch.zeros(transmittance.shape + (values.shape[-1],), dtype=values.dtype)
+        shape = transmittance.shape
+        if grad_leading is None:
+            grad_leading = torch.zeros(shape + (values.shape[-1] - 1,), dtype=values.dtype)
+        if grad_last is None:
+            grad_last = torch.zeros(shape + (1,), dtype=values.dtype)
         if grad_alpha is None:
             grad_alpha = torch.zeros_like(transmittance)
         else:
@@ -127,7 +132,7 @@ class _Composite(torch.autograd.Function):
         width, height = ctx.size
         grads = _extension().composite_backward(
             means2d, conics, opacities, values, offsets, ids, transmittance, last,
-            grad_rendered.contiguous(), grad_alpha.contiguous(), width, height,
+            grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), width, height,
         )
         return (*grads, None, None, None, None)
 
@@ -141,8 +146,9 @@ def composite(
     depths: torch.Tensor,
     width: int,
     height: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inputs (C, N, ·) on the CPU; outputs (C, H, W, D) blended values and (C, H, W, 1) alpha, no background."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inputs (C, N, ·) on the CPU, D ≥ 1 channels; outputs the blended values without background, split as
+    (C, H, W, D − 1) and the last channel (C, H, W, 1), and the alpha (C, H, W, 1)."""
     return _Composite.apply(means2d, conics, opacities, values, radii, depths, int(width), int(height))
 
 

@@ -338,7 +338,8 @@ constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
                    const int64_t* off, const int32_t* id, const scalar_t* transmittance,
-                   const int32_t* last_in, const scalar_t* grad_value, const scalar_t* grad_alpha, int64_t C, int64_t N,
+                   const int32_t* last_in, const scalar_t* grad_leading, const scalar_t* grad_last,
+                   const scalar_t* grad_alpha, int64_t C, int64_t N,
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles();
@@ -377,7 +378,8 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     gAT[p] = grad_alpha[pix] * transmittance[pix];  // d(1 - T_final)/d alpha_i = T_final / (1 - alpha_i)
                     last[p] = last_in[pix];
                     max_last = std::max(max_last, last[p]);
-                    for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
+                    for (int64_t d = 0; d + 1 < D; ++d) gC[p * D + d] = grad_leading[pix * (D - 1) + d];
+                    if (D > 0) gC[p * D + D - 1] = grad_last[pix];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
                 if (kk >= kPrefetchAhead) {
@@ -462,12 +464,15 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
 std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                               torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
                                               torch::Tensor transmittance, torch::Tensor last,
-                                              torch::Tensor grad_values, torch::Tensor grad_alpha, int64_t width,
+                                              torch::Tensor grad_leading, torch::Tensor grad_last,
+                                              torch::Tensor grad_alpha, int64_t width,
                                               int64_t height) {
     const Grid grid = make_grid(width, height);
     const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
     means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
-    values = values.contiguous(), grad_values = grad_values.contiguous();
+    values = values.contiguous(), grad_leading = grad_leading.contiguous(), grad_last = grad_last.contiguous();
+    TORCH_CHECK(D >= 1 && grad_leading.numel() == C * height * width * (D - 1) && grad_last.numel() == C * height * width,
+                "composite_backward: gradients must be (C, H, W, D - 1) and (C, H, W, 1)");
     grad_alpha = grad_alpha.contiguous(), transmittance = transmittance.contiguous(), last = last.contiguous();
     auto g_mean = torch::zeros_like(means2d), g_conic = torch::zeros_like(conics);
     auto g_opac = torch::zeros_like(opacities), g_value = torch::zeros_like(values);
@@ -475,7 +480,8 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
         backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
                                 values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                 transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
-                                grad_values.data_ptr<scalar_t>(), grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
+                                grad_leading.data_ptr<scalar_t>(), grad_last.data_ptr<scalar_t>(),
+                                grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
                                 g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
                                 g_value.data_ptr<scalar_t>());
     });
