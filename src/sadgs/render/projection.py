@@ -6,6 +6,9 @@ extend = min(3.33, sqrt(2·ln(255·o))), the axis-aligned box of the ellipse out
 use gsplat's rule rather than 3·sqrt(max eigenvalue) so that `meta["radii"]` and the tile lists are the same
 for every backend. A Gaussian is valid iff near ≤ z ≤ far, det(Σ2D) > 0, o ≥ 1/255, everything is finite and
 its box touches the image; invalid Gaussians get radii 0, means2d 0 and conics 0.
+
+This module is the reference (the `torch` backend uses it); the `cpu` backend runs the same formulas in the same
+order natively (`csrc/rasterize_cpu.cpp`, hand-written backward) and is tested against it.
 """
 
 from __future__ import annotations
