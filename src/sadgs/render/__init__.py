@@ -139,7 +139,13 @@ def rasterize(
     if chosen == "gsplat":
         chosen = "torch"  # nothing to draw; gsplat's kernels are not needed for the background
 
-    proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    native_projection = chosen == "cpu" and not (viewmats.requires_grad or Ks.requires_grad)
+    if native_projection:
+        from . import cpu_backend
+
+        proj = cpu_backend.project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    else:
+        proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
     if sh_degree is not None:
         dirs = means[None, :, :] - camera_centres(viewmats)[:, None, :]
         coeffs = values if values.ndim == 4 else values[None].expand(n_cameras, -1, -1, -1)
@@ -151,13 +157,13 @@ def rasterize(
     if chosen == "cpu":
         from . import cpu_backend
 
-        rendered, alpha = cpu_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
+        colors, depth_sum, alpha = cpu_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
     else:
         rendered, alpha = torch_backend.composite(proj.means2d, proj.conics, opac, with_depth, proj.radii, proj.depths, width, height)
-    colors = rendered[..., :-1]
+        colors, depth_sum = rendered[..., :-1], rendered[..., -1:]
     if backgrounds is not None:
         colors = colors + backgrounds[:, None, None, :] * (1.0 - alpha)
-    depth = rendered[..., -1:] / alpha.clamp_min(1e-10)
+    depth = depth_sum / alpha.clamp_min(1e-10)
     meta = {
         "means2d": proj.means2d,
         "radii": proj.radii,

@@ -1,8 +1,8 @@
 """The native CPU backend: `csrc/rasterize_cpu.cpp` (C++17 + OpenMP), compiled on first use and cached.
 
-Projection and SH stay in PyTorch (autograd); the extension does tile binning, per-tile depth sort, blending
-and its hand-written backward. The build goes to `$SADGS_CACHE/extensions` (default
-`~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
+The extension does the EWA projection (forward and hand-written backward, parallel over Gaussians), tile
+binning, per-tile depth sort, blending and its hand-written backward; SH evaluation stays in PyTorch. The build
+goes to `$SADGS_CACHE/extensions` (default `~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
 kernel or torch rebuilds. Without a working compiler, `available()` is False after one warning and
 `rasterize` falls back to the `torch` backend.
 """
@@ -19,6 +19,8 @@ from types import ModuleType
 from typing import Any, Optional
 
 import torch
+
+from .projection import Projection
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
 CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
@@ -66,6 +68,42 @@ def available() -> bool:
     return _extension() is not None
 
 
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, means, quats, scales, opacities, viewmats, Ks, width: int, height: int, near: float, far: float,
+                eps2d: float):  # type: ignore[override]
+        ext = _extension()
+        inputs = [t.detach().contiguous() for t in (means, quats, scales, opacities, viewmats, Ks)]
+        means2d, conics, depths, radii, valid = ext.project_forward(*inputs, width, height, near, far, eps2d)
+        ctx.save_for_backward(*inputs[:3], *inputs[4:], valid)
+        ctx.settings = (width, height, near, far, eps2d)
+        ctx.mark_non_differentiable(radii)
+        return means2d, conics, depths, radii
+
+    @staticmethod
+    def backward(ctx: Any, grad_means2d, grad_conics, grad_depths, _grad_radii):  # type: ignore[override]
+        means, quats, scales, viewmats, Ks, valid = ctx.saved_tensors
+        shape = valid.shape
+        grad_means2d = torch.zeros(shape + (2,), dtype=means.dtype) if grad_means2d is None else grad_means2d
+        grad_conics = torch.zeros(shape + (3,), dtype=means.dtype) if grad_conics is None else grad_conics
+        grad_depths = torch.zeros(shape, dtype=means.dtype) if grad_depths is None else grad_depths
+        grads = _extension().project_backward(
+            means, quats, scales, viewmats, Ks, valid, grad_means2d, grad_conics, grad_depths, *ctx.settings
+        )
+        return (*grads, None, None, None, None, None, None, None, None)
+
+
+def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
+            viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, near_plane: float = 0.01,
+            far_plane: float = 1e10, eps2d: float = 0.3) -> Projection:
+    """`projection.project` in the native extension with a hand-written backward (to means, quats, scales;
+    not to the cameras, so it is only used when `viewmats` and `Ks` need no gradient)."""
+    means2d, conics, depths, radii = _Project.apply(
+        means, quats, scales, opacities, viewmats, Ks, int(width), int(height), float(near_plane), float(far_plane), float(eps2d)
+    )
+    return Projection(means2d=means2d, conics=conics, depths=depths, radii=radii)
+
+
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, means2d, conics, opacities, values, radii, depths, width: int, height: int):  # type: ignore[override]
@@ -75,13 +113,18 @@ class _Composite(torch.autograd.Function):
         rendered, transmittance, last, _ = ext.composite_forward(means2d, conics, opacities, values, offsets, ids, width, height)
         ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, transmittance, last)
         ctx.size = (width, height)
-        return rendered, (1.0 - transmittance)[..., None]
+        # The depth channel is returned on its own: slicing it off outside would cost two zero-filled
+        # image-sized gradients (slice backward) and their sum in every backward.
+        return rendered[..., :-1], rendered[..., -1:], (1.0 - transmittance)[..., None]
 
     @staticmethod
-    def backward(ctx: Any, grad_rendered, grad_alpha):  # type: ignore[override]
+    def backward(ctx: Any, grad_leading, grad_last, grad_alpha):  # type: ignore[override]
         means2d, conics, opacities, values, offsets, ids, transmittance, last = ctx.saved_tensors
-        if grad_rendered is None:
-            grad_rendered = torch.zeros(transmittance.shape + (values.shape[-1],), dtype=values.dtype)
+        shape = transmittance.shape
+        if grad_leading is None:
+            grad_leading = torch.zeros(shape + (values.shape[-1] - 1,), dtype=values.dtype)
+        if grad_last is None:
+            grad_last = torch.zeros(shape + (1,), dtype=values.dtype)
         if grad_alpha is None:
             grad_alpha = torch.zeros_like(transmittance)
         else:
@@ -89,7 +132,7 @@ class _Composite(torch.autograd.Function):
         width, height = ctx.size
         grads = _extension().composite_backward(
             means2d, conics, opacities, values, offsets, ids, transmittance, last,
-            grad_rendered.contiguous(), grad_alpha.contiguous(), width, height,
+            grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), width, height,
         )
         return (*grads, None, None, None, None)
 
@@ -103,8 +146,9 @@ def composite(
     depths: torch.Tensor,
     width: int,
     height: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inputs (C, N, ·) on the CPU; outputs (C, H, W, D) blended values and (C, H, W, 1) alpha, no background."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inputs (C, N, ·) on the CPU, D ≥ 1 channels; outputs the blended values without background, split as
+    (C, H, W, D − 1) and the last channel (C, H, W, 1), and the alpha (C, H, W, 1)."""
     return _Composite.apply(means2d, conics, opacities, values, radii, depths, int(width), int(height))
 
 
