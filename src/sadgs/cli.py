@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
     "eval-maps": ("sadgs.evaluation.commands:EvalMapsCommand", "score saved relevancy maps with a published protocol (lerf-ovs, 3d-ovs, ...)"),
+    "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""
