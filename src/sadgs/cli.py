@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
     "priors": ("sadgs.priors.commands:PriorsCommand", "2D priors: tracked masks, VLM descriptions, consensus anchors"),
     "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),
+    "eval": ("sadgs.evaluation.run_eval:EvalCommand", "score a run with a published protocol (lerf-ovs, 3d-ovs, ...), optionally sweep T and f_fg"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""

@@ -170,6 +170,18 @@ class QueryConfig:
 
 
 @dataclass
+class SweepConfig:
+    """The decoding sweep of `sadgs eval --sweep` (the paper's robustness contour over T and f_fg)."""
+
+    temperatures: Tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+    """Decoding temperatures T, log-spaced around the default 0.1: the relevancy saturates below 0.05 and
+    flattens towards 0.5 above 0.5."""
+    foreground_thresholds: Tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+    """f_fg values that replace the protocol's fixed mask threshold (0.4 for LERF-OVS) on the
+    min-max-normalised, clip(2x − 1) map: the whole open interval in steps of 0.1."""
+
+
+@dataclass
 class PriorsConfig:
     """2D priors from photos: masks, tracking, descriptions."""
 

@@ -1,0 +1,270 @@
+"""`sadgs eval RUN`: score a trained run with a published protocol, and the decoding sweep over T and f_fg.
+
+Each labelled frame is rendered once at the label resolution (frame_N is the camera at index N − 1 of the
+name-sorted cameras; its intrinsics are scaled when the label size differs from the camera's). The d-dim
+feature maps are kept, so that the sweep decodes them again at every temperature T through φ's folded fast
+path and rescoring at every f_fg costs no render. Relevancy maps are scored by the protocol code of
+`sadgs.evaluation.protocols`, the same code `sadgs eval-maps` uses on other methods' maps.
+
+Outputs: `RUN/eval/<protocol>.json` (totals, per query, per frame), `RUN/eval/<protocol>.md` (the markdown
+tables that go into `RUN/report.md`), and with `--sweep` `RUN/eval/<protocol>_sweep.{json,png}`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, Optional, Sequence
+
+import numpy as np
+import tyro
+
+from sadgs.config import PresetName, QueryConfig, SweepConfig, TextEncoderConfig
+
+if TYPE_CHECKING:
+    import torch
+
+    from sadgs.evaluation.labels import FrameLabels
+    from sadgs.evaluation.protocols import Protocol, ProtocolResult
+    from sadgs.query.field import SemanticField
+    from sadgs.scene.types import Camera
+
+FrameSelection = Literal["all", "train", "test"]
+
+
+def eval_stage_name(protocol: str) -> str:
+    """The manifest entry of one protocol's evaluation (several protocols can score the same run)."""
+    return f"eval-{protocol}"
+
+
+def camera_at_size(camera: "Camera", height: int, width: int) -> "Camera":
+    """The camera rendered at another resolution: K scaled per axis (pixel centres stay at +0.5)."""
+    if (camera.height, camera.width) == (height, width):
+        return camera
+    K = camera.K.astype(np.float64).copy()
+    K[0] *= width / camera.width
+    K[1] *= height / camera.height
+    return dataclasses.replace(camera, K=K, width=int(width), height=int(height))
+
+
+def frames_to_cameras(
+    frames: Sequence["FrameLabels"], cameras: Sequence["Camera"], which: FrameSelection, labels: Path
+) -> list[tuple["FrameLabels", "Camera"]]:
+    """Pair each labelled frame with its camera (index into the sorted cameras), keeping the chosen split."""
+    from sadgs.errors import SadgsError, input_error
+
+    pairs = []
+    for frame in frames:
+        if not 0 <= frame.index < len(cameras):
+            raise input_error(
+                labels / frame.name,
+                f"labels frame index {frame.index + 1} but the scene has {len(cameras)} cameras",
+                "the labels belong to another scene (frame_N is the N-th image sorted by name)",
+            )
+        camera = cameras[frame.index]
+        if which == "all" or camera.split == which:
+            pairs.append((frame, camera))
+    if not pairs:
+        raise SadgsError(f"{labels}: none of the {len(frames)} labelled frames is a {which} view (use --frames all)")
+    return pairs
+
+
+@dataclass
+class RenderedLabels:
+    """The selected label frames with their rendered feature maps, decodable at any temperature."""
+
+    frames: list["FrameLabels"]
+    cameras: list["Camera"]
+    features: list["torch.Tensor"]
+    """(H, W, d) per frame at the label resolution."""
+    categories: list[str]
+    query_embeddings: np.ndarray
+    canonical_embeddings: np.ndarray
+
+    def decode(self, field_: "SemanticField", temperature: float) -> dict[str, np.ndarray]:
+        """Frame name → (Q, H, W) float32 relevancy of every category at temperature T."""
+        from sadgs.query.relevancy import FoldedQuery
+
+        folded = FoldedQuery(field_.head, self.query_embeddings, self.canonical_embeddings, temperature)
+        return {f.name: folded(feats).cpu().numpy().astype(np.float32) for f, feats in zip(self.frames, self.features)}
+
+    def maps_for(self, maps: dict[str, np.ndarray]):
+        index = {c: i for i, c in enumerate(self.categories)}
+        return lambda frame, category: maps[frame.name][index[category]]
+
+
+def render_label_frames(
+    field_: "SemanticField", pairs: Sequence[tuple["FrameLabels", "Camera"]], progress: bool = True
+) -> RenderedLabels:
+    from tqdm import tqdm
+
+    categories: list[str] = []
+    for frame, _ in pairs:
+        categories += [c for c in frame.categories if c not in categories]
+    embeddings = field_.encoder.encode(categories + list(field_.cfg.canonical_phrases))
+    features = []
+    for frame, camera in tqdm(pairs, desc="eval: render features", unit="frame", disable=not progress):
+        features.append(field_.render_features(camera_at_size(camera, frame.height, frame.width)))
+    return RenderedLabels(
+        [f for f, _ in pairs], [c for _, c in pairs], features, categories,
+        embeddings[: len(categories)], embeddings[len(categories) :],
+    )
+
+
+def sweep_grid(
+    field_: "SemanticField", rendered: RenderedLabels, protocol: "Protocol", sweep: SweepConfig, progress: bool = True
+) -> dict[str, Any]:
+    """mIoU over (T, f_fg) with f_fg in place of the protocol's mask threshold; localization per T."""
+    from tqdm import tqdm
+
+    from sadgs.evaluation.protocols import score_frames
+
+    miou = np.zeros((len(sweep.temperatures), len(sweep.foreground_thresholds)))
+    localization: list[Optional[float]] = []
+    for i, temperature in enumerate(tqdm(sweep.temperatures, desc="eval: sweep T", disable=not progress)):
+        maps_for = rendered.maps_for(rendered.decode(field_, temperature))
+        for j, threshold in enumerate(sweep.foreground_thresholds):
+            variant = dataclasses.replace(protocol, threshold=float(threshold), localization=protocol.localization and j == 0)
+            result = score_frames(variant, rendered.frames, maps_for, progress=False)
+            miou[i, j] = result.miou
+            if j == 0:
+                localization.append(result.localization_accuracy)
+    best = np.unravel_index(int(np.argmax(miou)), miou.shape)
+    return {
+        "protocol": protocol.name,
+        "temperatures": list(sweep.temperatures),
+        "foreground_thresholds": list(sweep.foreground_thresholds),
+        "miou": miou.tolist(),
+        "miou_axes": "miou[i][j] at temperatures[i], foreground_thresholds[j]",
+        "localization_accuracy": localization,
+        "best": {"temperature": sweep.temperatures[best[0]], "foreground_threshold": sweep.foreground_thresholds[best[1]],
+                 "miou": float(miou[best])},
+        "protocol_threshold": protocol.threshold,
+    }
+
+
+def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
+    """The paper's decoding-robustness contour: mIoU (%) over log T and f_fg."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sadgs.io import atomic_path
+
+    temps = np.asarray(grid["temperatures"], float)
+    thresholds = np.asarray(grid["foreground_thresholds"], float)
+    miou = 100.0 * np.asarray(grid["miou"], float)
+    fig, ax = plt.subplots(figsize=(5.2, 4.0), dpi=120)
+    if len(temps) > 1 and len(thresholds) > 1:
+        filled = ax.contourf(temps, thresholds, miou.T, levels=12, cmap="viridis")
+        lines = ax.contour(temps, thresholds, miou.T, levels=6, colors="white", linewidths=0.6)
+        ax.clabel(lines, fmt="%.0f", fontsize=7)
+    else:
+        filled = ax.scatter(np.repeat(temps, len(thresholds)), np.tile(thresholds, len(temps)), c=miou.ravel(), cmap="viridis")
+    fig.colorbar(filled, ax=ax, label="mIoU (%)")
+    ax.set_xscale("log")
+    ax.set_xlabel("decoding temperature T")
+    ax.set_ylabel("foreground threshold $f_{fg}$")
+    best = grid["best"]
+    ax.plot([best["temperature"]], [best["foreground_threshold"]], "r*", markersize=10, label=f"best {100 * best['miou']:.1f}")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(f"{grid['protocol']}: mIoU over T and $f_{{fg}}$")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def result_markdown(result: "ProtocolResult", frames: FrameSelection, temperature: float) -> str:
+    from sadgs.evaluation.report import category_table, summary_table
+
+    return (
+        f"### {result.protocol} ({frames} labelled frames, T = {temperature:g})\n\n"
+        + summary_table([result]) + "\n" + category_table(result)
+    )
+
+
+def evaluate_run(
+    run_dir: Path,
+    protocol_name: str,
+    labels: Path,
+    frames: FrameSelection = "all",
+    query: QueryConfig | None = None,
+    text_encoder: TextEncoderConfig | None = None,
+    sweep: SweepConfig | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score the run's semantic field on the label frames; returns the summary (and the sweep grid)."""
+    from sadgs.errors import SadgsError, input_error
+    from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
+    from sadgs.io import write_json, write_text
+    from sadgs.pipeline.report import write_run_report
+    from sadgs.query.field import SemanticField
+
+    query = query or QueryConfig()
+    text_encoder = text_encoder or TextEncoderConfig()
+    protocol = get_protocol(protocol_name)
+    if sweep is not None and protocol.closed_set:
+        raise SadgsError(f"--sweep varies the mask threshold, which the closed-set protocol {protocol.name!r} does not have")
+    labels = Path(labels)
+    if not labels.is_dir():
+        raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
+    field_ = SemanticField.open(Path(run_dir), query, text_encoder)
+    size = (field_.cameras[0].height, field_.cameras[0].width)
+    label_frames = read_protocol_labels(protocol, labels, size if protocol.labels != "lerf" else None)
+    pairs = frames_to_cameras(label_frames, field_.cameras, frames, labels)
+    run = field_.run
+    out_dir = run.root / "eval"
+    with run.stage(eval_stage_name(protocol.name)) as record:
+        rendered = render_label_frames(field_, pairs, progress)
+        maps_for = rendered.maps_for(rendered.decode(field_, query.temperature))
+        result = score_frames(protocol, rendered.frames, maps_for, progress=progress)
+        summary = {"protocol": protocol.name, "description": protocol.summary, "labels": labels.resolve(),
+                   "frames_selection": frames, "temperature": query.temperature,
+                   "canonical_phrases": list(query.canonical_phrases), "encoder": field_.encoder.name, **result.to_dict()}
+        write_json(record.output(out_dir / f"{protocol.name}.json"), summary)
+        write_text(record.output(out_dir / f"{protocol.name}.md"), result_markdown(result, frames, query.temperature))
+        record.metrics.update({k: v for k, v in result.summary().items() if k != "protocol"}, labels=str(labels.resolve()),
+                              frames_selection=frames)
+        if sweep is not None:
+            grid = sweep_grid(field_, rendered, protocol, sweep, progress)
+            write_json(record.output(out_dir / f"{protocol.name}_sweep.json"), grid)
+            plot_sweep(record.output(out_dir / f"{protocol.name}_sweep.png"), grid)
+            summary["sweep"] = grid
+    write_run_report(run)
+    return summary
+
+
+@dataclass
+class EvalCommand:
+    """Score a run's semantic field with a published protocol: render the label frames, decode relevancy per
+    labelled query, score; optionally sweep the decoding temperature T and the foreground threshold f_fg."""
+
+    run_dir: tyro.conf.Positional[Path]
+    """Run folder with a complete semantic stage."""
+    labels: Path
+    """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder."""
+    protocol: str = "lerf-ovs"
+    """lerf-ovs, lerf-ovs-v2, mip360-gags, 3d-ovs or 3d-ovs-v2."""
+    frames: FrameSelection = "all"
+    """Which labelled frames to score: all, or only those whose camera is a train or test view."""
+    sweep: bool = False
+    """Also score mIoU over the grid --sweep-grid.temperatures × --sweep-grid.foreground-thresholds."""
+    sweep_grid: SweepConfig = field(default_factory=SweepConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+    """Device and batch size only: the encoder is the one φ was trained against (head.json)."""
+    preset: PresetName = "paper"
+
+    def run(self) -> int:
+        summary = evaluate_run(self.run_dir, self.protocol, self.labels, self.frames, self.query, self.text_encoder,
+                               self.sweep_grid if self.sweep else None)
+        print((self.run_dir / "eval" / f"{summary['protocol']}.md").read_text())
+        if "sweep" in summary:
+            best = summary["sweep"]["best"]
+            print(f"sweep: best mIoU {100 * best['miou']:.2f}% at T={best['temperature']:g}, f_fg={best['foreground_threshold']:g} "
+                  f"→ {self.run_dir / 'eval' / (summary['protocol'] + '_sweep.png')}")
+        print(f"wrote {self.run_dir / 'eval' / (summary['protocol'] + '.json')} and {self.run_dir / 'report.md'}")
+        return 0
