@@ -21,6 +21,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "priors": ("sadgs.priors.commands:PriorsCommand", "2D priors: tracked masks, VLM descriptions, consensus anchors"),
     "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),
     "eval": ("sadgs.evaluation.run_eval:EvalCommand", "score a run with a published protocol (lerf-ovs, 3d-ovs, ...), optionally sweep T and f_fg"),
+    "run": ("sadgs.pipeline.run:RunCommand", "run every stage on a scene (geometry → priors → semantic → queries → eval), resuming complete stages"),
+    "demo": ("sadgs.pipeline.demo:DemoCommand", "the embedded demo: synthetic scene → full pipeline → report.md (about 5 minutes on a laptop CPU)"),
+    "bench": ("sadgs.pipeline.bench:BenchCommand", "synthetic benchmark: per-view targets, SAD, SAD+GSFL and gate ablations over seeds"),
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""
@@ -28,12 +31,20 @@ Only the chosen command's module is imported, so `sadgs` starts fast."""
 SECTION_NAMES = {f.name for f in dataclasses.fields(__import__("sadgs.config", fromlist=["PipelineConfig"]).PipelineConfig)}
 
 
-def _preset_from_argv(argv: Sequence[str]) -> str:
+def _preset_from_argv(argv: Sequence[str], default: str = "paper") -> str:
     for i, arg in enumerate(argv):
         if arg == "--preset" and i + 1 < len(argv):
             return argv[i + 1]
         if arg.startswith("--preset="):
             return arg.split("=", 1)[1]
+    return default
+
+
+def _default_preset(cls: type) -> str:
+    """The command's own `preset` default (`sadgs demo` defaults to `demo`), else `paper`."""
+    for f in dataclasses.fields(cls):
+        if f.name == "preset" and isinstance(f.default, str):
+            return f.default
     return "paper"
 
 
@@ -82,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if name not in COMMANDS:
             raise SadgsError(f"unknown command {name!r} (available: {', '.join(COMMANDS)})")
         cls = _load(COMMANDS[name][0])
-        default = _default_instance(cls, preset(_preset_from_argv(rest)))
+        default = _default_instance(cls, preset(_preset_from_argv(rest, _default_preset(cls))))
         command = tyro.cli(cls, default=default, args=rest, prog=f"sadgs {name}", description=COMMANDS[name][1])
         code = command.run()
     except SadgsError as exc:
