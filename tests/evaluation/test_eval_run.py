@@ -1,0 +1,126 @@
+"""`sadgs eval RUN`: scoring a run whose answers are known, label-size scaling, frame selection, the sweep, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pipeline_eval_run import CAMERA_X, make_semantic_run, write_labels
+
+from sadgs.config import QueryConfig, SweepConfig
+from sadgs.errors import SadgsError
+from sadgs.evaluation.run_eval import camera_at_size, evaluate_run
+
+
+@pytest.fixture(scope="module")
+def semantic_run(tmp_path_factory, minilm_encoder) -> Path:
+    root = tmp_path_factory.mktemp("eval_run")
+    run = make_semantic_run(root, minilm_encoder)
+    write_labels(root / "labels")
+    return run
+
+
+def test_eval_scores_the_known_field_and_writes_json_and_report(semantic_run):
+    summary = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", progress=False)
+    assert summary["summary"]["frames"] == len(CAMERA_X)
+    assert summary["summary"]["pairs"] == 2 * len(CAMERA_X)
+    # each query is relevant on its own square only: the squares are segmented and localised
+    for name, scores in summary["per_category"].items():
+        assert scores["miou"] > 0.6, name
+        assert scores["localization_accuracy"] == 1.0, name
+    saved = json.loads((semantic_run / "eval" / "lerf-ovs.json").read_text())
+    assert saved["summary"]["miou"] == pytest.approx(summary["summary"]["miou"])
+    report = (semantic_run / "report.md").read_text()
+    assert "| lerf-ovs | 4 | 8 |" in report
+    numbers = json.loads((semantic_run / "report.json").read_text())
+    assert numbers["semantic"]["miou"] == pytest.approx(summary["summary"]["miou"])
+    assert numbers["semantic"]["loc_acc"] == 1.0
+    manifest = json.loads((semantic_run / "manifest.json").read_text())
+    assert manifest["stages"]["eval-lerf-ovs"]["status"] == "complete"
+
+
+def test_labels_at_twice_the_camera_size_render_at_label_resolution(semantic_run, tmp_path):
+    labels = write_labels(tmp_path / "labels_2x", scale=2.0)
+    summary = evaluate_run(semantic_run, "lerf-ovs", labels, progress=False)
+    assert summary["frames"][0]["queries"][0]["iou"] > 0.6
+    assert summary["summary"]["localization_accuracy"] == 1.0
+
+
+def test_camera_at_size_scales_intrinsics_per_axis(semantic_run):
+    from sadgs.scene.types import Camera
+
+    K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    camera = Camera("a.png", K, np.eye(4), 32, 24, Path("a.png"))
+    scaled = camera_at_size(camera, 48, 96)
+    assert (scaled.width, scaled.height) == (96, 48)
+    np.testing.assert_allclose(scaled.K, [[90.0, 0, 48], [0, 60.0, 24], [0, 0, 1]])
+    assert camera_at_size(camera, 24, 32) is camera
+
+
+def test_frames_test_keeps_only_held_out_views(semantic_run):
+    # test_every = 8 holds out the first of the 4 cameras
+    summary = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", frames="test", progress=False)
+    assert [f["frame"] for f in summary["frames"]] == ["frame_00001"]
+    with pytest.raises(SadgsError, match="none of the 1 labelled frames is a train view"):
+        only_test = semantic_run.parent / "labels_test_only"
+        only_test.mkdir(exist_ok=True)
+        shutil.copy(semantic_run.parent / "labels" / "frame_00001.json", only_test)
+        evaluate_run(semantic_run, "lerf-ovs", only_test, frames="train", progress=False)
+
+
+def test_sweep_grid_shape_figure_and_that_f_fg_matters(semantic_run):
+    sweep = SweepConfig(temperatures=(0.05, 0.1, 0.5), foreground_thresholds=(0.2, 0.4, 0.6, 0.99))
+    summary = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", sweep=sweep, progress=False)
+    grid = json.loads((semantic_run / "eval" / "lerf-ovs_sweep.json").read_text())
+    assert np.asarray(grid["miou"]).shape == (3, 4)
+    assert len(grid["localization_accuracy"]) == 3
+    assert (semantic_run / "eval" / "lerf-ovs_sweep.png").stat().st_size > 1000
+    # at the protocol's own threshold and temperature the sweep reproduces the plain score
+    assert grid["miou"][1][1] == pytest.approx(summary["summary"]["miou"])
+    # a threshold of 0.99 keeps almost nothing of the squares: the grid is not constant
+    assert grid["miou"][1][3] < grid["miou"][1][1]
+    assert grid["best"]["miou"] == pytest.approx(np.max(grid["miou"]))
+    assert "lerf-ovs_sweep.png" in (semantic_run / "report.md").read_text()
+
+
+def test_temperature_comes_from_the_query_config(semantic_run):
+    hot = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", query=QueryConfig(temperature=0.5),
+                       progress=False)
+    assert hot["temperature"] == 0.5
+
+
+def test_bad_inputs_are_one_line_errors(semantic_run, tmp_path, minilm_encoder):
+    labels = semantic_run.parent / "labels"
+    with pytest.raises(SadgsError, match="unknown protocol 'lerf'"):
+        evaluate_run(semantic_run, "lerf", labels, progress=False)
+    with pytest.raises(SadgsError, match="labels folder not found"):
+        evaluate_run(semantic_run, "lerf-ovs", tmp_path / "nowhere", progress=False)
+    with pytest.raises(SadgsError, match="closed-set"):
+        evaluate_run(semantic_run, "3d-ovs", labels, sweep=SweepConfig(), progress=False)
+    untrained = make_semantic_run(tmp_path / "untrained", minilm_encoder, semantic=False)
+    with pytest.raises(SadgsError, match="no complete semantic stage"):
+        evaluate_run(untrained, "lerf-ovs", labels, progress=False)
+    assert not (untrained / "eval").exists()
+    other_scene = tmp_path / "labels_other"
+    other_scene.mkdir()
+    label = json.loads((labels / "frame_00001.json").read_text())
+    label["info"]["name"] = "frame_00009.jpg"
+    (other_scene / "frame_00009.json").write_text(json.dumps(label))
+    with pytest.raises(SadgsError, match="labels frame index 9 but the scene has 4 cameras"):
+        evaluate_run(semantic_run, "lerf-ovs", other_scene, progress=False)
+
+
+def test_eval_cli_exit_code_and_message(semantic_run, capsys):
+    from sadgs.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", str(semantic_run), "--labels", str(semantic_run.parent / "missing")])
+    assert exit_info.value.code == 2
+    assert "labels folder not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", str(semantic_run), "--labels", str(semantic_run.parent / "labels"), "--frames", "test"])
+    assert exit_info.value.code == 0
+    assert "| lerf-ovs | 1 | 2 |" in capsys.readouterr().out
