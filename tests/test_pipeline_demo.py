@@ -1,0 +1,128 @@
+"""`sadgs demo` and `sadgs bench synthetic` end to end at toy settings (40×30 scene, 10 views, 10 iterations).
+
+The demo is made in BENCH/seed_0, where the benchmark then finds seed 0's geometry and priors complete and only
+trains the semantic variants: one real pipeline run serves both tests."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sadgs.config import demo_preset
+from sadgs.errors import SadgsError
+from sadgs.pipeline.bench import bench_table, run_bench, variant_folder
+from sadgs.pipeline.demo import run_demo
+from sadgs.runs import RunFolder
+
+ITERATIONS = 10
+
+
+def toy_config():
+    cfg = demo_preset()
+    return dataclasses.replace(
+        cfg,
+        geometry=dataclasses.replace(cfg.geometry, iterations=ITERATIONS),
+        semantic=dataclasses.replace(cfg.semantic, iterations=ITERATIONS),
+    )
+
+
+@pytest.fixture(scope="module")
+def toy_spec(tmp_path_factory) -> Path:
+    from sadgs.scene.synthetic import DEFAULT_SPEC
+
+    spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
+    spec["image"].update(width=40, height=30, supersample=1)
+    spec["orbit"]["views"] = 10
+    spec["sparse"]["points"] = 400
+    spec.setdefault("tracker", {}).setdefault("reentry", {})["enabled"] = False  # 10 views: nothing leaves and returns
+    path = tmp_path_factory.mktemp("spec") / "toy.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory, toy_spec) -> Path:
+    out = tmp_path_factory.mktemp("bench") / "seed_0"
+    run_demo(out, toy_config(), spec=toy_spec, seed=0, progress=False)
+    return out
+
+
+def test_demo_writes_report_with_numbers_times_and_figures(demo_dir):
+    numbers = json.loads((demo_dir / "report.json").read_text())
+    assert set(numbers["stages"]) == {"scene", "geometry", "priors", "semantic", "query", "eval-lerf-ovs"}
+    assert all(seconds > 0 for seconds in numbers["stages"].values())
+    assert np.isfinite(numbers["geometry"]["psnr"])
+    assert 0.0 <= numbers["semantic"]["miou"] <= 1.0
+    assert 0.0 <= numbers["semantic"]["loc_acc"] <= 1.0
+    evaluated = json.loads((demo_dir / "eval" / "lerf-ovs.json").read_text())
+    assert evaluated["frames_selection"] == "test"
+    held_out = {c.name for c in __import__("sadgs.scene", fromlist=["load_scene"]).load_scene(
+        demo_dir / "scene", demo_preset().data).test_cameras}
+    assert len(evaluated["frames"]) == len(held_out) > 0
+    report = (demo_dir / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    for figure in ("priors/anchor_similarity.png", "semantic/gsfl.png", "semantic/loss.png", "geometry/training_curve.png"):
+        assert figure in links
+    overlays = [link for link in links if link.endswith("_overlay.png")]
+    assert {Path(p).parent.name for p in overlays} == {"red_mug", "egg", "green_apple"}
+    for rel in links:
+        assert (demo_dir / rel).is_file(), rel
+    assert "### lerf-ovs (test labelled frames" in report
+
+
+def test_rerunning_the_demo_skips_every_stage(demo_dir, toy_spec):
+    before = json.loads((demo_dir / "report.json").read_text())
+    after = run_demo(demo_dir, toy_config(), spec=toy_spec, seed=0, progress=False)
+    assert after["stages"] == before["stages"]
+    assert after["semantic"]["miou"] == before["semantic"]["miou"]
+    with pytest.raises(SadgsError, match="holds the demo of"):
+        run_demo(demo_dir, toy_config(), spec=toy_spec, seed=1, progress=False)
+
+
+def test_bench_shares_geometry_and_priors_and_aggregates_over_seeds(demo_dir, toy_spec):
+    bench = demo_dir.parent
+    geometry_seconds = RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"]
+    result = run_bench(bench, toy_config(), spec=toy_spec, seeds=1, variants=("SAD only", "SAD+GSFL"), progress=False)
+    assert RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"] == geometry_seconds  # not retrained
+    for name in ("SAD only", "SAD+GSFL"):
+        run = RunFolder(demo_dir / "variants" / name.lower().replace(" ", "_").replace("+", "_"))
+        assert (run.root / "geometry").is_symlink() and run.is_complete("semantic")
+        assert 0.0 <= result["summary"][name]["miou"]["mean"] <= 1.0
+        assert result["summary"][name]["miou"]["std"] == 0.0 and result["summary"][name]["miou"]["seeds"] == 1
+    gsfl_flags = {name: json.loads((demo_dir / "variants" / slug / "semantic" / "metrics.json").read_text())["gsfl"]
+                  for name, slug in (("SAD only", "sad_only"), ("SAD+GSFL", "sad_gsfl"))}
+    assert gsfl_flags == {"SAD only": False, "SAD+GSFL": True}
+    assert result["summary"]["SAD only"]["label_error_before"]["mean"] is None  # no GSFL, no relabelling to count
+    table = (bench / "bench.md").read_text()
+    assert "| SAD only |" in table and "| SAD+GSFL |" in table
+    with pytest.raises(SadgsError, match="unknown variant"):
+        run_bench(bench, toy_config(), spec=toy_spec, seeds=1, variants=("SAD++",), progress=False)
+
+
+def test_bench_table_mean_and_sample_std():
+    per_seed = {"0": {"A": {"miou": 0.2, "loc_acc": 0.5, "label_error_before": None, "label_error_after": None}},
+                "1": {"A": {"miou": 0.4, "loc_acc": 0.7, "label_error_before": None, "label_error_after": None}}}
+    table, summary = bench_table(per_seed, ["A"])
+    assert summary["A"]["miou"]["mean"] == pytest.approx(0.3)
+    assert summary["A"]["miou"]["std"] == pytest.approx(np.std([0.2, 0.4], ddof=1))
+    assert "| A | 30.0 ± 14.1 | 60.0 ± 14.1 | – | – |" in table
+
+
+def test_variant_folder_links_the_base_stages(tmp_path):
+    base = RunFolder(tmp_path / "base")
+    for stage in ("geometry", "priors"):
+        with base.stage(stage) as rec:
+            (base.stage_dir(stage) / "out.txt").write_text(stage)
+            rec.output(base.root / stage / "out.txt")
+    base.set_data(tmp_path)
+    base.save_config(demo_preset())
+    run = variant_folder(base, "SAD+GSFL w/o gate 2")
+    assert run.root.name == "sad_gsfl_w_o_gate_2"
+    assert run.is_complete("geometry") and run.is_complete("priors") and not run.is_complete("semantic")
+    assert run.data_path() == tmp_path.resolve()
