@@ -118,7 +118,7 @@ def generate_scene(spec: SceneSpec, seed: int, out: Path | str, *, spec_path: Pa
     """Generate the scene described by `spec` with `seed` into `out`; returns the summary written to synth.json."""
     from tqdm import tqdm
 
-    out = Path(out)
+    out = Path(out).resolve()  # `--out .` still has a name and a parent for the hidden sibling folder
     _check_target(out, overwrite)
     started = time.perf_counter()
     tmp = out.parent / f".{out.name}.synth-tmp"
@@ -189,7 +189,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
     tracker = simulate_tracker(spec, gt_ids, seed)
     for stem, mask in zip(stems, tracker.masks):
         write_track_mask(tmp / "object_mask" / f"{stem}.png", mask, bits=8)
-    descriptions, entries = describe_tracks(spec, tracker.tracks, tracker.masks, gt_ids, view_names, seed)
+    descriptions, entries = describe_tracks(spec, tracker, gt_ids, view_names, seed)
     write_descriptions(tmp / "descriptions.json", descriptions)
 
     objects_json = [
