@@ -186,9 +186,14 @@ class PriorsConfig:
     """2D priors from photos: masks, tracking, descriptions."""
 
     masks: str = "sam2"
-    """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`."""
+    """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`; a bare
+    `import-gg` / `import-deva` reads the scene's `object_mask/` / `Annotations/`."""
     describer: str = "file"
-    """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`."""
+    """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`; a bare `file` reads the scene's
+    `descriptions.json`."""
+    sam2_image_size: Optional[int] = None
+    """Run SAM2 at this input size instead of its config's 1024 (a multiple of 64): faster and coarser,
+    for small GPUs or CPUs. None keeps the released model's resolution."""
     video_checkpoint: Optional[str] = None
     """`<sam2 checkpoint>[,<config>]` of the video predictor when `masks` is `sam:`. Without it, SAM detects
     on every frame and ids are carried from frame to frame by IoU alone (no propagation)."""
@@ -201,7 +206,7 @@ class PriorsConfig:
     points_per_batch: int = 64
     pred_iou_thresh: float = 0.7
     """Keep masks whose predicted IoU exceeds this. Below SAM's 0.88 default because small objects score
-    lower; LangSplat uses 0.7 for the same reason."""
+    lower (LangSplat also uses 0.7)."""
     stability_score_thresh: float = 0.85
     """Keep masks stable under a ±1 logit threshold shift (LangSplat's 0.85; SAM's default 0.95 drops thin
     and small objects)."""

@@ -156,6 +156,13 @@ def test_openai_backend_good_and_malformed_answers_are_cached(tmp_path, monkeypa
     assert same_crops.asked == 0 and same_crops.tracks == {5: [{"view": "000.jpg", "text": "coffee mug"}]}
 
 
+def test_answers_in_content_parts_are_joined(tmp_path):
+    cfg = quick_cfg(vlm_model="m")
+    parts = {"choices": [{"message": {"content": [{"type": "text", "text": "potted "}, {"type": "text", "text": "plant"}]}}]}
+    with FakeVLM([("json", parts)]) as server:
+        assert OpenAIDescriber(server.url, cfg).ask(b"png", "p", 0.0) == "potted plant"
+
+
 def test_rerun_costs_nothing(tmp_path):
     views = {1: crops(2)}
     cache = AnswerCache(tmp_path / "cache")
@@ -217,3 +224,6 @@ def test_descriptions_from_file_translates_imported_ids(tmp_path):
     assert descriptions_from_file(path, [1, 2], {123456: 1, 300: 2}) == {1: [{"view": "a.jpg", "text": "bird"}]}
     with pytest.raises(SadgsError, match="do not contain"):
         descriptions_from_file(path, [1, 2], {})
+    write_descriptions(path, {1: [{"view": "a.jpg", "text": "bird"}], 9: [{"view": "z.jpg", "text": "lamp"}]})
+    with pytest.warns(UserWarning, match="do not appear in the training masks"):
+        assert sorted(descriptions_from_file(path, [1, 2], {1: 1, 2: 2})) == [1]

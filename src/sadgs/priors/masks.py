@@ -30,19 +30,28 @@ SAM2_SIZE_CODES = {"tiny": "t", "small": "s", "base_plus": "b+", "large": "l"}
 # ---- overlaps and NMS ------------------------------------------------------------------------------
 
 
+def grid_cell(shape: tuple[int, int], resolution: int) -> int:
+    """Side in pixels of the square grid cells that give `resolution` cells along the longer side."""
+    return max(1, math.ceil(max(shape) / max(1, resolution)))
+
+
 def mask_grid(masks: np.ndarray, resolution: int) -> np.ndarray:
     """(N, H, W) bool → (N, cells) float32 coverage fractions on a grid with `resolution` cells along the
-    longer side. Processed in chunks so that memory stays at a few masks at full resolution."""
+    longer side (box sums with torch's pooling, in chunks so memory stays at a few full-size masks).
+    Border cells that overhang the image count their outside pixels as empty."""
+    import torch
+    import torch.nn.functional as F
+
     masks = np.asarray(masks, dtype=bool)
     n, h, w = masks.shape
-    f = max(1, math.ceil(max(h, w) / max(1, resolution)))
+    f = grid_cell((h, w), resolution)
     gh, gw = math.ceil(h / f), math.ceil(w / f)
     out = np.empty((n, gh * gw), dtype=np.float32)
-    chunk = max(1, (1 << 24) // max(1, gh * gw * f * f))
+    chunk = max(1, (1 << 24) // max(1, h * w))
     for start in range(0, n, chunk):
-        block = np.zeros((min(chunk, n - start), gh * f, gw * f), dtype=np.float32)
-        block[:, :h, :w] = masks[start : start + chunk]
-        out[start : start + chunk] = block.reshape(-1, gh, f, gw, f).mean(axis=(2, 4)).reshape(-1, gh * gw)
+        block = torch.from_numpy(masks[start : start + chunk]).to(torch.float32)[:, None]
+        sums = F.avg_pool2d(block, f, stride=f, ceil_mode=True, divisor_override=1)
+        out[start : start + chunk] = (sums / (f * f)).reshape(len(block), -1).numpy()
     return out
 
 
@@ -58,10 +67,15 @@ def grid_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def nms_masks(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
     """Indices of the masks kept by greedy IoU + containment NMS in descending score order."""
-    n = len(masks)
+    return nms_grids(mask_grid(masks, cfg.nms_resolution), scores, cfg)
+
+
+def nms_grids(grid: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) -> np.ndarray:
+    """`nms_masks` on precomputed grids: all overlaps from one matrix product, then a greedy pass over
+    the masks (one vector operation per mask, none per pixel)."""
+    n = len(grid)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    grid = mask_grid(masks, cfg.nms_resolution)
     inter = grid @ grid.T
     self_area = np.diag(inter).copy()
     union = self_area[:, None] + self_area[None, :] - inter
@@ -106,9 +120,10 @@ def masks_to_id_map(masks: np.ndarray, scores: np.ndarray, cfg: PriorsConfig) ->
     if n == 0:
         return np.zeros((h, w), dtype=np.int32)
     min_pixels = max(1, int(round(cfg.min_mask_fraction * h * w)))
-    areas = masks.reshape(n, -1).sum(axis=1)
-    sized = np.flatnonzero((areas >= min_pixels) & (areas <= cfg.max_mask_fraction * h * w))
-    keep = sized[nms_masks(masks[sized], np.asarray(scores)[sized], cfg)]
+    grid = mask_grid(masks, cfg.nms_resolution)
+    areas = grid.sum(axis=1, dtype=np.float64) * grid_cell((h, w), cfg.nms_resolution) ** 2  # exact pixel counts
+    sized = np.flatnonzero((areas >= min_pixels - 0.5) & (areas <= cfg.max_mask_fraction * h * w))
+    keep = sized[nms_grids(grid[sized], np.asarray(scores)[sized], cfg)]
     return paint_id_map(masks[keep], min_pixels)
 
 
@@ -160,6 +175,11 @@ class AmgGenerator:
         return _amg_records_to_arrays(records, image.shape[:2])
 
 
+def _first_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[0] if lines else type(exc).__name__)[:160]
+
+
 def resolve_device(device: str) -> str:
     if device != "auto":
         return device
@@ -191,7 +211,23 @@ def check_sam2_checkpoint(checkpoint: Path) -> None:
         )
 
 
-def build_sam2_model(checkpoint: Path, config: str | None, device: str, *, video: bool = False):
+def sam2_resolution_overrides(image_size: int | None) -> list[str]:
+    """Hydra overrides that run SAM2 at another input size (the memory attention's RoPE grid follows)."""
+    if image_size is None:
+        return []
+    if image_size % 64 or image_size < 128:
+        raise SadgsError(f"--priors.sam2-image-size {image_size}: must be a multiple of 64, at least 128")
+    grid = image_size // 16
+    return [
+        f"++model.image_size={image_size}",
+        f"++model.memory_attention.layer.self_attention.feat_sizes=[{grid},{grid}]",
+        f"++model.memory_attention.layer.cross_attention.feat_sizes=[{grid},{grid}]",
+    ]
+
+
+def build_sam2_model(
+    checkpoint: Path, config: str | None, device: str, *, video: bool = False, image_size: int | None = None
+):
     """Build SAM2 (image model, or the video predictor) from a checkpoint and config on the user's disk."""
     check_sam2_checkpoint(checkpoint)
     config = config or sam2_config_for(checkpoint)
@@ -202,19 +238,25 @@ def build_sam2_model(checkpoint: Path, config: str | None, device: str, *, video
         raise SadgsError("SAM2 masks need the `sam2` package (pip install 'sadgs[sam]')") from None
     builder = build_sam2_video_predictor if video else build_sam2
     try:
-        return builder(config, str(checkpoint), device=resolve_device(device))
+        return builder(
+            config, str(checkpoint), device=resolve_device(device), hydra_overrides_extra=sam2_resolution_overrides(image_size)
+        )
     except MissingConfigException:
         raise SadgsError(
             f"{config}: not a SAM2 config (use one packaged with sam2, e.g. configs/sam2.1/sam2.1_hiera_l.yaml)"
         ) from None
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"does not match SAM2 config {config} ({str(exc)[:120]})", "pass the matching config") from None
+        raise input_error(checkpoint, f"does not match SAM2 config {config} ({_first_line(exc)})", "pass the matching config") from None
 
 
 def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
     from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator
 
-    return AmgGenerator(SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg)))
+    amg = SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg))
+    # SAM2ImagePredictor hard-codes the feature sizes of a 1024-px input; derive them from the model's size
+    side = model.image_size // 4
+    amg.predictor._bb_feat_sizes = [(side, side), (side // 2, side // 2), (side // 4, side // 4)]
+    return AmgGenerator(amg)
 
 
 def check_sam_checkpoint(checkpoint: Path) -> None:
@@ -235,7 +277,7 @@ def build_sam_model(checkpoint: Path, device: str):
     try:
         model = sam_model_registry[arch](checkpoint=str(checkpoint))
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({str(exc)[:120]})") from None
+        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({_first_line(exc)})") from None
     return model.to(resolve_device(device)).eval()
 
 

@@ -4,11 +4,13 @@ Outputs (registered with the run's manifest, so an interrupted stage is not mark
     priors/masks/<stem>.png        16-bit track ids at the training resolution, one per training image
     priors/descriptions.json       descriptions file (track id → [{"view", "text"}])
     priors/descriptions_log.json   rejected VLM answers, tracks without descriptions, tracking events
+    priors/tracks_preview.png      a few views with their track ids in colour
     priors/anchors.json, anchors.safetensors, anchor_similarity.png   (sadgs.priors.anchors)
 """
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -34,6 +36,21 @@ from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_map
 from sadgs.runs import RunFolder
 
 
+SCENE_DEFAULTS = {"import-gg": "object_mask", "import-deva": "Annotations", "file": "descriptions.json"}
+"""A bare `import-gg`, `import-deva` or `file` spec means the scene's own tracks or descriptions file
+(Gaussian Grouping's and `sadgs synth`'s layout)."""
+
+
+def resolve_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
+    """Fill bare specs in with the scene's paths, so the run's config.json records what was used."""
+    changes = {}
+    for name in ("masks", "describer"):
+        value = getattr(cfg, name)
+        if value in SCENE_DEFAULTS:
+            changes[name] = f"{value}:{Path(scene) / SCENE_DEFAULTS[value]}"
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
 def check_specs(cfg: PriorsConfig) -> MaskSpec:
     """Fail fast on bad specs and missing files, before the scene is loaded or a model is built."""
     spec = parse_mask_spec(cfg.masks)
@@ -48,6 +65,10 @@ def check_specs(cfg: PriorsConfig) -> MaskSpec:
     describer = parse_describer_spec(cfg.describer)
     if describer.kind == "file" and not Path(describer.target).is_file():
         raise input_error(describer.target, "descriptions file not found", "write one or use qwen3-vl:/openai:")
+    if describer.kind == "qwen3-vl" and not (Path(describer.target).expanduser() / "config.json").is_file():
+        raise input_error(
+            describer.target, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder"
+        )
     return spec
 
 
@@ -62,14 +83,20 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
         )
         return maps, mapping, order, stats
 
-    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator
+    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator, segments
     from sadgs.priors.tracking import Sam2Propagator
     from sadgs.scene import load_image
 
     frames = [(np.clip(load_image(cameras[i]), 0, 1) * 255).round().astype(np.uint8) for i in tqdm(order, desc="priors: load images")]
+    sizes = {f.shape[:2] for f in frames}
+    if len(sizes) > 1:
+        raise SadgsError(
+            f"{spec.path}: tracking needs one image size, the scene has {len(sizes)} ({sorted(sizes)[:3]}); "
+            "track elsewhere and import the masks (import-deva:/import-gg:)"
+        )
     detect_every = cfg.detect_every
     if spec.kind == "sam2":
-        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device), cfg)
+        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device, image_size=cfg.sam2_image_size), cfg)
         video = (spec.path, spec.config)
     else:
         generator = sam_generator(build_sam_model(spec.path, cfg.device), cfg)
@@ -78,17 +105,17 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
             path, _, config = cfg.video_checkpoint.partition(",")
             video = (Path(path).expanduser(), config or None)
     if video is not None:
-        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True)
+        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True, image_size=cfg.sam2_image_size)
         propagate = Sam2Propagator(predictor, frames, workdir)
     else:
         detect_every = 1
         propagate = None
-    book = TrackBook.from_config(cfg)
+    book = TrackBook.from_config(cfg, frames[0].shape[0] * frames[0].shape[1])
     bar = tqdm(total=len(frames), desc="priors: track")
     try:
         per_frame = track(
             len(frames),
-            lambda t: list(_segments_list(detect(generator, frames[t], cfg))),
+            lambda t: list(segments(detect(generator, frames[t], cfg)).values()),
             propagate if propagate is not None else _carry_previous,
             book,
             detect_every,
@@ -107,10 +134,6 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
     return back, {}, order, stats
 
 
-def _segments_list(id_map: np.ndarray) -> list[np.ndarray]:
-    return [id_map == i for i in np.unique(id_map) if i != 0]
-
-
 def _carry_previous(start: int, masks: dict, n: int) -> list[dict]:
     """No video predictor: the next frame starts from the previous frame's masks (used with detect_every=1)."""
     return [dict(masks) for _ in range(n)]
@@ -120,7 +143,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
     """Build the priors of one scene into `run`; returns the stage metrics."""
     from sadgs.scene import load_image, load_scene
 
-    pcfg = cfg.priors
+    pcfg = resolve_specs(cfg.priors, scene_path)
     spec = check_specs(pcfg)
     describer_spec = parse_describer_spec(pcfg.describer)
     scene = load_scene(Path(scene_path), cfg.data)
@@ -142,6 +165,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
             record.output(mask_dir / f"{Path(camera.name).stem}.png")
             write_track_mask(mask_dir / f"{Path(camera.name).stem}.png", ids, bits=16)
 
+        plot_tracks(cameras, maps, order, load_image, record.output(out_dir / "tracks_preview.png"))
         track_ids = sorted({int(v) for m in maps for v in np.unique(m) if v != 0})
         log: dict = {"tracking": stats, "rejected": []}
         if describer_spec.kind == "file":
@@ -198,6 +222,41 @@ def representative_views(cameras, maps, order, track_ids, cfg: PriorsConfig, loa
         for track_id in by_camera[index]:
             crops[(track_id, index)] = outlined_crop(image, maps[index] == track_id, cfg)
     return {t: [(cameras[i].name, crops[(t, i)]) for i in wanted[t]] for t in track_ids if wanted[t]}
+
+
+def plot_tracks(cameras, maps, order, load_image, path: Path, n_views: int = 8) -> None:
+    """Views spread along the tracking order with their track ids in colour: one look shows whether ids
+    stay the same across views."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sadgs.io import atomic_path
+
+    picks = [order[int(round(p))] for p in np.linspace(0, len(order) - 1, min(n_views, len(order)))]
+    palette = np.random.default_rng(0).uniform(0.2, 1.0, size=(max(int(m.max()) for m in maps) + 1, 3))
+    palette[0] = 0
+    cols = min(4, len(picks))
+    rows = -(-len(picks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows * cameras[0].height / cameras[0].width + 0.4), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, index in zip(axes.ravel(), picks):
+        ids = maps[index]
+        image = np.clip(load_image(cameras[index]), 0, 1)
+        overlay = np.where(ids[..., None] > 0, 0.45 * image + 0.55 * palette[ids], image)
+        ax.imshow(overlay)
+        for track_id in np.unique(ids):
+            ys, xs = np.nonzero(ids == track_id)
+            if track_id and len(ys) > 0.002 * ids.size:
+                ax.text(xs.mean(), ys.mean(), str(track_id), color="white", fontsize=7, ha="center", va="center")
+        ax.set_title(cameras[index].name, fontsize=8)
+    fig.suptitle(f"tracked ids in {len(picks)} of {len(order)} views (same colour = same track)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path) -> list[Path]:
