@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Optional, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, Sequence
 
 import numpy as np
 import tyro
@@ -242,7 +242,7 @@ class EvalCommand:
     """Score a run's semantic field with a published protocol: render the label frames, decode relevancy per
     labelled query, score; optionally sweep the decoding temperature T and the foreground threshold f_fg."""
 
-    run_dir: tyro.conf.Positional[Path]
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
     labels: Path
     """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder."""

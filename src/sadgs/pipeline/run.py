@@ -12,7 +12,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Annotated, Any, Callable, Optional, Sequence
 
 import tyro
 
@@ -183,7 +183,7 @@ class RunCommand:
     """Run every stage on a scene: geometry → priors → semantic → (queries) → (eval with --labels). Stages whose
     outputs are complete are skipped, so rerunning an interrupted command resumes it."""
 
-    scene: tyro.conf.Positional[Path]
+    scene: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA")]
     """Scene folder (COLMAP, LLFF or transforms.json)."""
     out: Path
     """Run folder (created, or resumed when it exists)."""
