@@ -142,7 +142,7 @@ def run_bench(
               "seconds": seconds}
     write_json(Path(out) / "bench.json", result)
     write_text(Path(out) / "bench.md",
-               f"# sadgs bench synthetic ({seeds} seeds, LERF-OVS on the held-out views, mean ± std)\n\n{table}")
+               f"# sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n\n{table}")
     return result
 
 
