@@ -119,3 +119,18 @@ def test_eval_step_runs_once_per_labels_and_frames(tmp_path, minilm_encoder):
     assert run_pipeline(scene, run_dir, demo_preset(), labels=labels, progress=False) == {}
     assert list(run_pipeline(scene, run_dir, demo_preset(), labels=labels, frames="test", progress=False)) == ["eval-lerf-ovs"]
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["summary"]["frames"] == 1
+
+
+def test_demo_and_bench_commands_default_to_the_demo_preset():
+    from sadgs.cli import _default_instance, _default_preset, _preset_from_argv
+    from sadgs.config import paper_preset, preset
+    from sadgs.pipeline.bench import BenchCommand
+    from sadgs.pipeline.demo import DemoCommand
+    from sadgs.pipeline.run import RunCommand
+
+    assert _default_preset(DemoCommand) == _default_preset(BenchCommand) == "demo"
+    assert _default_preset(RunCommand) == "paper"
+    demo = _default_instance(DemoCommand, preset(_preset_from_argv([], _default_preset(DemoCommand))))
+    assert demo.geometry == demo_preset().geometry and demo.semantic == demo_preset().semantic
+    paper = _default_instance(DemoCommand, preset(_preset_from_argv(["--preset", "paper"], "demo")))
+    assert paper.semantic.iterations == paper_preset().semantic.iterations
