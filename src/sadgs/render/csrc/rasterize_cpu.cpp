@@ -7,8 +7,9 @@
 // Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
 // every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
-// list back to front, recovering T by division, and adds one tile's worth of gradient per Gaussian to the
-// outputs with atomics: nothing per pixel-Gaussian pair is ever stored.
+// list back to front, recovering T by division, sums each Gaussian's gradient over the tile's pixels and adds
+// it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
+// nothing per pixel-Gaussian pair is ever stored.
 
 #include <torch/extension.h>
 
@@ -64,6 +65,26 @@ inline void row_falloff(scalar_t mx, scalar_t my, scalar_t ca, scalar_t cb, scal
     }
 }
 
+// Tile lists are in depth order, so each Gaussian's data is a cache miss: fetch a few entries ahead.
+constexpr int64_t kPrefetchAhead = 4;
+
+template <typename scalar_t>
+inline void prefetch_gaussian(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
+                              int64_t i, int64_t D) {
+    __builtin_prefetch(mean + 2 * i);
+    __builtin_prefetch(conic + 3 * i);
+    __builtin_prefetch(opac + i);
+    for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d);
+}
+
+template <typename scalar_t>
+inline void prefetch_for_write(scalar_t* mean, scalar_t* conic, scalar_t* opac, scalar_t* value, int64_t i, int64_t D) {
+    __builtin_prefetch(mean + 2 * i, 1);
+    __builtin_prefetch(conic + 3 * i, 1);
+    __builtin_prefetch(opac + i, 1);
+    for (int64_t d = 0; d < D; d += 64 / int64_t(sizeof(scalar_t))) __builtin_prefetch(value + i * D + d, 1);
+}
+
 struct Grid {
     int64_t width, height, tiles_x, tiles_y;
     int64_t n_tiles() const { return tiles_x * tiles_y; }
@@ -87,29 +108,43 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
 // ellipse sigma <= ln(255 o) (slightly enlarged against rounding), so that alpha is only evaluated where it
 // can matter. Pixels outside it have alpha < 1/255 and are skipped by every backend, so this is exact.
 struct Footprint {
-    bool exact_rows;  // false: the conic is not positive definite; visit the whole tile and let alpha decide
-    double mx, my, a, b, c, sigma_cut;
-    int64_t x0, x1, y_begin, y_end;
+    int64_t y_begin, y_end;
+    int32_t row_begin[kTile], row_end[kTile];  // columns [row_begin, row_end) of row y_begin + r, absolute
 
-    Footprint(double mx_, double my_, double a_, double b_, double c_, double opacity, int64_t x0_, int64_t x1_,
-              int64_t y0, int64_t y1)
-        : mx(mx_), my(my_), a(a_), b(b_), c(c_), x0(x0_), x1(x1_) {
-        const double det = a * c - b * b;
-        exact_rows = a > 0 && det > 0 && std::isfinite(det);
+    Footprint(double mx, double my, double a, double b, double c, double opacity, int64_t x0, int64_t x1, int64_t y0,
+              int64_t y1) {
         y_begin = y0, y_end = y1;
         if (!(opacity > 0)) {  // alpha is 0 everywhere
             y_end = y_begin;
             return;
         }
-        sigma_cut = std::log(255.0 * opacity) + 1e-2;
+        const double sigma_cut = std::log(255.0 * opacity) + 1e-2;
         if (sigma_cut < 0) {  // alpha < 1/255 everywhere
             y_end = y_begin;
             return;
         }
-        if (exact_rows) {
-            const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
-            y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
-            y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
+        const double det = a * c - b * b;
+        if (!(a > 0 && det > 0 && std::isfinite(det))) {  // not positive definite: visit the tile, alpha decides
+            for (int64_t r = 0; r < y1 - y0; ++r) row_begin[r] = int32_t(x0), row_end[r] = int32_t(x1);
+            return;
+        }
+        const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
+        y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
+        y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
+        const double inv_a = 1.0 / a, two_cut = 2.0 * sigma_cut;
+        const int32_t rows = int32_t(y_end - y_begin), first = int32_t(y_begin);
+        double lo[kTile], hi[kTile];
+#pragma omp simd
+        for (int32_t r = 0; r < rows; ++r) {
+            const double v = (double(first + r) + 0.5) - my;
+            const double disc = std::max(b * b * v * v - a * (c * v * v - two_cut), 0.0);
+            const double root = std::sqrt(disc);
+            lo[r] = mx + (-b * v - root) * inv_a - 0.5 - 1e-3;
+            hi[r] = mx + (-b * v + root) * inv_a - 0.5 + 1e-3;
+        }
+        for (int32_t r = 0; r < rows; ++r) {
+            row_begin[r] = int32_t(clamp_index(std::ceil(lo[r]), x0, x1));
+            row_end[r] = int32_t(clamp_index(std::floor(hi[r]) + 1.0, x0, x1));
         }
     }
 
@@ -117,21 +152,8 @@ struct Footprint {
         return int64_t(std::min(std::max(v, double(lo)), double(hi)));
     }
 
-    // Columns [begin, end) of row y.
     void row(int64_t y, int64_t& begin, int64_t& end) const {
-        if (!exact_rows) {
-            begin = x0, end = x1;
-            return;
-        }
-        const double v = (double(y) + 0.5) - my;
-        const double disc = b * b * v * v - a * (c * v * v - 2.0 * sigma_cut);
-        if (disc < 0) {
-            begin = end = x0;
-            return;
-        }
-        const double root = std::sqrt(disc);
-        begin = clamp_index(std::ceil(mx + (-b * v - root) / a - 0.5 - 1e-3), x0, x1);
-        end = clamp_index(std::floor(mx + (-b * v + root) / a - 0.5 + 1e-3) + 1.0, x0, x1);
+        begin = row_begin[y - y_begin], end = row_end[y - y_begin];
     }
 };
 
@@ -224,6 +246,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             const int64_t active = (x1 - x0) * (y1 - y0);
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
+                if (k + kPrefetchAhead < end) prefetch_gaussian(mean, conic, opac, value, c * N + id[k + kPrefetchAhead], D);
                 const int64_t i = c * N + id[k];
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
@@ -293,11 +316,24 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tenso
     return {out_value, out_transmittance, out_last, blended};
 }
 
+// Gradient sums of one thread: straight into the outputs (thread 0, or the only thread), into a private
+// copy that is added to the outputs at the end, or, when private copies would be too big, with atomics.
 template <typename scalar_t>
-inline void atomic_add(scalar_t* target, scalar_t value) {
+struct GradientSink {
+    scalar_t *mean, *conic, *opac, *value;
+    bool atomic;
+
+    void add(scalar_t* target, scalar_t v) const {
+        if (atomic) {
 #pragma omp atomic
-    *target += value;
-}
+            *target += v;
+        } else {
+            *target += v;
+        }
+    }
+};
+
+constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
@@ -306,8 +342,20 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles();
-#pragma omp parallel num_threads(at::get_num_threads())
+    const int threads = std::max(1, at::get_num_threads());
+    const int64_t per_copy = C * N * (6 + D);
+    const bool private_copies =
+        threads > 1 && int64_t(threads - 1) * per_copy * int64_t(sizeof(scalar_t)) <= kMaxPrivateGradientBytes;
+    std::vector<std::vector<scalar_t>> copies(private_copies ? threads - 1 : 0);
+#pragma omp parallel num_threads(threads)
     {
+        const int thread = omp_get_thread_num();
+        GradientSink<scalar_t> sink{g_mean, g_conic, g_opac, g_value, threads > 1 && !private_copies};
+        if (private_copies && thread > 0) {
+            std::vector<scalar_t>& copy = copies[thread - 1];
+            copy.assign(per_copy, scalar_t(0));
+            sink = {copy.data(), copy.data() + 2 * C * N, copy.data() + 5 * C * N, copy.data() + 6 * C * N, false};
+        }
         const int64_t Dp = std::max<int64_t>(D, 1);
         std::vector<scalar_t> T(kTilePixels), S(kTilePixels * Dp), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
         std::vector<int32_t> last(kTilePixels);
@@ -332,6 +380,11 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     for (int64_t d = 0; d < D; ++d) gC[p * D + d] = grad_value[pix * D + d];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
+                if (kk >= kPrefetchAhead) {
+                    const int64_t ahead = c * N + id[begin + kk - kPrefetchAhead];
+                    prefetch_gaussian(mean, conic, opac, value, ahead, D);
+                    prefetch_for_write(sink.mean, sink.conic, sink.opac, sink.value, ahead, D);
+                }
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
@@ -382,14 +435,25 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     }
                 }
                 if (!touched) continue;
-                atomic_add(g_mean + 2 * i, gmx);
-                atomic_add(g_mean + 2 * i + 1, gmy);
-                atomic_add(g_conic + 3 * i, ga);
-                atomic_add(g_conic + 3 * i + 1, gb);
-                atomic_add(g_conic + 3 * i + 2, gc);
-                atomic_add(g_opac + i, go);
-                for (int64_t d = 0; d < D; ++d) atomic_add(g_value + i * D + d, gv[d]);
+                sink.add(sink.mean + 2 * i, gmx);
+                sink.add(sink.mean + 2 * i + 1, gmy);
+                sink.add(sink.conic + 3 * i, ga);
+                sink.add(sink.conic + 3 * i + 1, gb);
+                sink.add(sink.conic + 3 * i + 2, gc);
+                sink.add(sink.opac + i, go);
+                for (int64_t d = 0; d < D; ++d) sink.add(sink.value + i * D + d, gv[d]);
             }
+        }
+    }
+    const int64_t CN = C * N;
+    for (const std::vector<scalar_t>& copy : copies) {
+        const scalar_t* src = copy.data();
+#pragma omp parallel for num_threads(threads) schedule(static)
+        for (int64_t e = 0; e < per_copy; ++e) {
+            if (e < 2 * CN) g_mean[e] += src[e];
+            else if (e < 5 * CN) g_conic[e - 2 * CN] += src[e];
+            else if (e < 6 * CN) g_opac[e - 5 * CN] += src[e];
+            else g_value[e - 6 * CN] += src[e];
         }
     }
 }
