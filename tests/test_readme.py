@@ -1,8 +1,9 @@
 """The README's quickstart is what CI runs: two commands, the second one identical to `.ci/run`'s."""
 
 import re
+from pathlib import Path
 
-from conftest import REPO
+REPO = Path(__file__).resolve().parents[1]
 
 
 def quickstart_commands() -> list[str]:
