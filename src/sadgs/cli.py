@@ -13,6 +13,8 @@ import importlib
 import sys
 from typing import Any, Sequence
 
+from sadgs.config import SECTION_NAMES
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sadgs.pipeline.demo:DemoCommand", "the embedded demo: synthetic scene → full pipeline → report.md"),
     "run": ("sadgs.pipeline.run:RunCommand", "run every stage on a scene (geometry → priors → semantic → queries → eval), resuming complete stages"),
@@ -30,8 +32,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 """Subcommand name → (`module:Class`, one-line help). A command is listed only once it works end to end.
 Only the chosen command's module is imported, so `sadgs` starts fast."""
-
-SECTION_NAMES = {f.name for f in dataclasses.fields(__import__("sadgs.config", fromlist=["PipelineConfig"]).PipelineConfig)}
 
 
 def _preset_from_argv(argv: Sequence[str], default: str = "paper") -> str:

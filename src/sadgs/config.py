@@ -359,6 +359,15 @@ def preset(name: str) -> PipelineConfig:
     return PRESETS[name]()
 
 
+SECTION_NAMES = tuple(f.name for f in dataclasses.fields(PipelineConfig))
+"""Fields of a command named like one of these take the preset's section (see `cli.py`)."""
+
+
+def with_sections(base: PipelineConfig, command: object) -> PipelineConfig:
+    """`base` with every config section that `command` carries (a field named like a section) put in."""
+    return dataclasses.replace(base, **{name: getattr(command, name) for name in SECTION_NAMES if hasattr(command, name)})
+
+
 def to_dict(cfg: object) -> dict:
     """A JSON-ready dict of a config dataclass."""
     return dataclasses.asdict(cfg)  # type: ignore[arg-type]

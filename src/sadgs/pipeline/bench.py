@@ -18,7 +18,16 @@ from typing import Any, Callable, Literal, Optional, Sequence
 import numpy as np
 import tyro
 
-from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, PresetName, QueryConfig, SemanticConfig, preset
+from sadgs.config import (
+    DataConfig,
+    GeometryConfig,
+    PipelineConfig,
+    PresetName,
+    QueryConfig,
+    SemanticConfig,
+    preset,
+    with_sections,
+)
 from sadgs.runs import RunFolder
 
 
@@ -167,8 +176,7 @@ class BenchCommand:
     query: QueryConfig = field(default_factory=QueryConfig)
 
     def run(self) -> int:
-        cfg = dataclasses.replace(preset(self.preset), data=self.data, geometry=self.geometry, semantic=self.semantic,
-                                  query=self.query)
+        cfg = with_sections(preset(self.preset), self)
         run_bench(self.out, cfg, spec=self.spec, seeds=self.seeds, variants=self.variants)
         print((self.out / "bench.md").read_text())
         print(f"wrote {self.out / 'bench.json'}")

@@ -13,7 +13,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, PresetName, QueryConfig, SemanticConfig, preset
+from sadgs.config import (
+    DataConfig,
+    GeometryConfig,
+    PipelineConfig,
+    PresetName,
+    QueryConfig,
+    SemanticConfig,
+    preset,
+    with_sections,
+)
 from sadgs.runs import RunFolder
 
 DEMO_PROMPTS = ("red mug", "egg", "green apple")
@@ -92,8 +101,7 @@ class DemoCommand:
     query: QueryConfig = field(default_factory=QueryConfig)
 
     def run(self) -> int:
-        cfg = dataclasses.replace(preset(self.preset), data=self.data, geometry=self.geometry, semantic=self.semantic,
-                                  query=self.query)
+        cfg = with_sections(preset(self.preset), self)
         numbers = run_demo(self.out, cfg, spec=self.spec, seed=self.seed, prompts=self.prompts)
         stages = numbers["stages"]
         sem, geo = numbers["semantic"], numbers["geometry"]
