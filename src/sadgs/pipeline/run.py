@@ -26,6 +26,7 @@ from sadgs.config import (
     QueryConfig,
     SemanticConfig,
     TextEncoderConfig,
+    with_sections,
 )
 from sadgs.evaluation.run_eval import FrameSelection
 from sadgs.runs import RunFolder
@@ -205,8 +206,7 @@ class RunCommand:
     query: QueryConfig = field(default_factory=QueryConfig)
 
     def pipeline_config(self) -> PipelineConfig:
-        return PipelineConfig(data=self.data, geometry=self.geometry, text_encoder=self.text_encoder, anchors=self.anchors,
-                              semantic=self.semantic, query=self.query, priors=self.priors)
+        return with_sections(PipelineConfig(), self)
 
     def run(self) -> int:
         run_pipeline(self.scene, self.out, self.pipeline_config(), labels=self.labels, protocol=self.protocol,
