@@ -144,18 +144,25 @@ class SemanticConfig:
     lr_features: float = 2.5e-3
     lr_head: float = 1e-3
     init_feature_std: float = 0.1
+    """f_i start as N(0, std²): small and random, so φ starts near its bias and views are not all equal."""
     background_weight: float = 0.0
     """Weight of a background term added to L_sad (0, the `paper` default, = the paper's loss exactly; the
-    `demo` preset uses 1). The paper supervises only
-    the foreground Ω, which leaves the features of the table, walls and sky untrained, so a text query lights
-    them up (on the demo scene 80% of the table passed relevancy > 0.5 for "red mug"). The term applies the
-    same L2 + ½(1−cos) distance, over the tracker's background pixels (id 0), to the normalised mean of the
-    query's canonical phrases (object, things, stuff, texture): such a feature loses every pairwise softmax
-    of the relevancy rule, so background is irrelevant to any query by construction."""
+    `demo` preset uses 1). The paper supervises only the foreground Ω, which leaves the features of the
+    table, walls and sky untrained, so a text query lights them up (on the demo scene 80% of the table passed
+    relevancy > 0.5 for "red mug"). The term applies the same L2 + ½(1−cos) distance, over the tracker's
+    background pixels (id 0), to the normalised mean embedding of `background_phrases`."""
+    background_phrases: Tuple[str, ...] = ("background",)
+    """What the background term pulls the tracker's background to. The protocols min-max normalise each
+    relevancy map, so the background (its lowest value) sets the scale against which a neighbouring object
+    is compared. The canonical phrases' mean (the previous target) loses every pairwise softmax by the widest
+    margin, which pushes that floor so far down that a similar object (the blue mug for "red mug", the apples
+    for "orange") lands above the protocols' 0.7 cut. The word "background" keeps the background below every
+    object query yet closer to them: with each labelled pixel carrying its object's anchor exactly (demo
+    scene, MiniLM, T = 1, the training views), LERF-OVS mIoU is 80.1% against 74.5% for the canonical mean
+    ("the floor" 80.1%, "a wall" 79.7%, "a wooden table" 79.2%)."""
     background_samples: int = 4096
     """Background pixels drawn (uniformly, with replacement) per iteration for that term: an unbiased mean
     at a fixed cost, instead of running φ on the whole background."""
-    """f_i start as N(0, std²): small and random, so φ starts near its bias and views are not all equal."""
     gsfl: GSFLConfig = field(default_factory=GSFLConfig)
     checkpoint_every: int = 5000
     backend: Backend = "auto"

@@ -149,7 +149,7 @@ def test_corrupt_checkpoint_is_a_one_line_error(tiny_run):
 
 
 def test_background_term_makes_the_background_irrelevant_to_queries(tiny_run, minilm):
-    """With the background term, the tracker's background renders close to the canonical phrases' mean."""
+    """With the background term (pulled to "background"), the tracker's background loses to an object query."""
     import torch.nn.functional as F
 
     from sadgs.query.field import SemanticField
@@ -166,5 +166,15 @@ def test_background_term_makes_the_background_irrelevant_to_queries(tiny_run, mi
     from sadgs.priors.formats import read_track_mask
 
     mask = torch.from_numpy(read_track_mask(tiny_run / "priors" / "masks" / "frame_01.png"))
-    assert float((rel[mask == 0] > 0.5).float().mean()) < 0.05
+    # The ideal background feature ("background") scores 0.18 for "red mug" at T = 0.1; in this 32×24 view the
+    # pixels next to an object blend the two features, so a few percent of the background sit higher.
+    assert float(rel[mask == 0].median()) < 0.25
+    assert float((rel[mask == 0] > 0.5).float().mean()) < 0.1
     assert float((rel[mask == 1] > 0.5).float().mean()) > 0.9
+
+
+def test_background_term_without_phrases_is_a_one_line_error(tiny_run):
+    cfg = dataclasses.replace(tiny_config(5), background_phrases=("  ",))
+    with pytest.raises(SadgsError, match="semantic.background_phrases is empty"):
+        run_semantic(tiny_run, cfg, progress=False)
+    assert RunFolder(tiny_run).stage_status("semantic") is None

@@ -157,8 +157,12 @@ class SemanticTrainer:
         return encoder
 
     def _background_target(self) -> torch.Tensor:
-        """(D,) normalised mean of the canonical phrases' embeddings (see SemanticConfig.background_weight)."""
-        vectors = self._encoder().encode(list(self.cfg.query.canonical_phrases))
+        """(D,) normalised mean of the background phrases' embeddings (see SemanticConfig.background_phrases)."""
+        phrases = [p for p in self.scfg.background_phrases if p.strip()]
+        if not phrases:
+            raise SadgsError("semantic.background_phrases is empty while semantic.background_weight > 0 "
+                             "(give a phrase, e.g. --semantic.background-phrases background, or set the weight to 0)")
+        vectors = self._encoder().encode(phrases)
         mean = vectors.mean(axis=0)
         return torch.from_numpy(mean / max(float(np.linalg.norm(mean)), 1e-12)).to(self.device)
 
