@@ -62,6 +62,23 @@ def test_render_gaussians_applies_activations():
 
 
 @pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_pixel_scale_renders_the_trained_image_sampled_more_finely(backend):
+    """At 3× the resolution, pixel (3i+1, 3j+1) has the centre of pixel (i, j): with the low-pass scaled by 3²
+    it must see exactly the trained image; with the unscaled 0.3 px² filter it does not."""
+    from sadgs.evaluation.run_eval import camera_at_size
+
+    camera = make_cameras(24, 20, 1)[0]
+    model = make_model(features=4)
+    coarse = render_gaussians(model, [camera], channels="features", backend=backend).colors[0]
+    fine_camera = camera_at_size(camera, 60, 72)
+    fine = render_gaussians(model, [fine_camera], channels="features", backend=backend, pixel_scale=3.0).colors[0]
+    torch.testing.assert_close(fine[1::3, 1::3], coarse, atol=2e-5, rtol=1e-4)
+    unscaled = render_gaussians(model, [fine_camera], channels="features", backend=backend).colors[0]
+    assert (unscaled[1::3, 1::3] - coarse).abs().max() > 1e-2
+
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
 def test_gsplat_default_strategy_runs_on_our_meta(backend):
     strategy_module = pytest.importorskip("gsplat.strategy")
     cams = make_cameras()

@@ -8,6 +8,7 @@ and relevancy per Gaussian through the folded fast path.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -111,10 +112,15 @@ class SemanticField:
 
     @torch.no_grad()
     def render_features(self, camera: Camera) -> torch.Tensor:
-        """(H, W, d) rendered semantic features of one view (zero where nothing was rendered)."""
+        """(H, W, d) rendered semantic features of one view (zero where nothing was rendered).
+
+        A scene camera rendered at another size (`evaluation.run_eval.camera_at_size`, e.g. at the label
+        resolution) keeps the training resolution's low-pass (see `render_gaussians`'s pixel_scale)."""
         from sadgs.render import render_gaussians
 
-        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.cfg.backend).colors[0]
+        trained = next((c for c in self.cameras if c.name == camera.name), camera)
+        scale = math.sqrt(camera.width * camera.height / (trained.width * trained.height))
+        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.cfg.backend, pixel_scale=scale).colors[0]
 
     def relevancy_maps(self, camera: Camera, folded: FoldedQuery) -> torch.Tensor:
         """(Q, H, W) relevancy of each folded query in one view."""

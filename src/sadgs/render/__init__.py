@@ -102,6 +102,10 @@ def camera_centres(viewmats: torch.Tensor) -> torch.Tensor:
     return -torch.einsum("cji,cj->ci", rot, viewmats[:, :3, 3])
 
 
+LOWPASS_EPS2D = 0.3
+"""3DGS's screen-space low-pass: eps2d px² added to every projected covariance (gsplat's default)."""
+
+
 def rasterize(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -117,7 +121,7 @@ def rasterize(
     backgrounds: Optional[torch.Tensor] = None,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
-    eps2d: float = 0.3,
+    eps2d: float = LOWPASS_EPS2D,
     backend: str = "auto",
 ) -> RenderOutput:
     """Render N Gaussians into C pinhole cameras; differentiable w.r.t. means, quats, scales, opacities, values.
@@ -210,11 +214,15 @@ def render_gaussians(
     sh_degree: Optional[int] = None,
     background: BackgroundLike = None,
     backend: str = "auto",
+    pixel_scale: float = 1.0,
 ) -> RenderOutput:
     """Render a raw-parameter `Gaussians` (activations applied here) into same-sized `Camera`s.
 
     channels="rgb" renders SH colour up to `sh_degree` (default: all the model has); "features" renders
-    `g.features`.
+    `g.features`. `pixel_scale`: the cameras are this many times the resolution the Gaussians were trained
+    at. The low-pass is defined in training pixels, so it is scaled by pixel_scale²: the render is the
+    trained image sampled more finely. With the unscaled 0.3 px² filter, Gaussians that only the wider training
+    filter made visible (thin objects, silhouettes) render too thin and leave gaps.
     """
     sizes = {(int(c.width), int(c.height)) for c in cameras}
     if len(sizes) != 1:
@@ -235,7 +243,8 @@ def render_gaussians(
     return rasterize(
         g.means, g.quats, g.scales, g.opacities, values, viewmats, Ks, width, height,
         sh_degree=degree, backgrounds=_background_tensor(background, len(cameras), n_out, g.means), backend=backend,
+        eps2d=LOWPASS_EPS2D * pixel_scale**2,
     )
 
 
-__all__ = ["BACKENDS", "RenderOutput", "camera_centres", "camera_tensors", "rasterize", "render_gaussians", "resolve_backend"]
+__all__ = ["BACKENDS", "LOWPASS_EPS2D", "RenderOutput", "camera_centres", "camera_tensors", "rasterize", "render_gaussians", "resolve_backend"]
