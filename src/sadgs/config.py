@@ -345,11 +345,11 @@ def demo_preset() -> PipelineConfig:
     )
     # T = 0.1 is calibrated for CLIP, whose text embeddings all lie within cos ~0.7-0.9 of each other, so
     # query-vs-canonical margins are ~0.1. MiniLM's space is wider (canonical phrases at cos ~0.3 from object
-    # names), so at T = 0.1 every object saturates the pairwise softmax. The `sadgs eval --sweep` on the
-    # demo scene's *training* views picks T = 1 (LERF-OVS mIoU 61.9% vs 57.4% at 0.1, threshold 0.4;
-    # labels at 160×120).
-    # At T = 1 relevancies span ~0.4-0.65, so the 3D selection threshold moves with it: the same sweep picks
-    # f_fg = 0.6.
+    # names), so at T = 0.1 every object saturates the pairwise softmax. `sadgs eval --sweep --frames train`
+    # on the noise-off demo scene (LERF-OVS, threshold 0.4): mIoU 64.9% at T = 0.1, 69.3% at 0.2, 75.6% at
+    # 0.5, 76.4% at 1 and 76.6% at 2, so T = 1, where the curve has levelled off.
+    # At T = 1 relevancies span ~0.45-0.65, so the 3D selection threshold moves with it. Mean IoU of the raw
+    # mask `relevancy > f_fg` over the same training views peaks at 0.72 for f_fg = 0.55 and is 0.71 at 0.6.
     cfg.query = dataclasses.replace(cfg.query, temperature=1.0, foreground_threshold=0.6)
     return cfg
 
