@@ -17,7 +17,7 @@ def test_paper_preset_has_the_papers_schedule_and_loss():
 
 def test_demo_preset_departures_are_the_documented_ones():
     demo, paper = demo_preset(), paper_preset()
-    assert demo.semantic.background_weight == 1.0
+    assert demo.semantic.background_weight == 1.0 and demo.semantic.background_phrases == ("background",)
     assert demo.query.temperature == 1.0 and demo.query.foreground_threshold == 0.6
     assert demo.geometry.iterations < paper.geometry.iterations and demo.semantic.iterations < paper.semantic.iterations
 
