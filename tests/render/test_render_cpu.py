@@ -138,3 +138,29 @@ def test_missing_compiler_falls_back_to_torch_with_a_warning(tmp_path: Path):
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["torch", "True"]
     assert "compiling the native CPU rasterizer" in done.stderr
+
+
+def test_host_tuned_build_falls_back_to_portable_flags(monkeypatch):
+    from sadgs.render import cpu_backend
+
+    tried = []
+
+    def build(cflags):
+        tried.append(cflags)
+        if "-march=native" in cflags:
+            raise RuntimeError("error: unsupported option '-march=native'")
+        return "portable module"
+
+    monkeypatch.setattr(cpu_backend, "_build", build)
+    assert cpu_backend._extension.__wrapped__() == "portable module"
+    assert tried == [cpu_backend.HOST_CFLAGS, cpu_backend.PORTABLE_CFLAGS]
+
+
+def test_host_tuned_builds_are_cached_per_cpu(monkeypatch):
+    from sadgs.render import cpu_backend
+
+    here = cpu_backend.build_directory(cpu_backend.HOST_CFLAGS)
+    portable = cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS)
+    monkeypatch.setattr(cpu_backend, "host_signature", lambda: "another cpu")
+    assert cpu_backend.build_directory(cpu_backend.HOST_CFLAGS) != here
+    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) == portable

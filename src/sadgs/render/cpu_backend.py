@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import platform
 import sys
 import warnings
 from pathlib import Path
@@ -23,10 +24,14 @@ import torch
 from .projection import Projection
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
-CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
+PORTABLE_CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
 """-fno-trapping-math (no FP traps; results unchanged) lets GCC vectorise the clamped exp; -ffast-math gave no
-measurable gain and no -march, so one build runs on any x86-64. The source is C++17; torch's own default
-standard (C++20 for torch 2.15) is left in place for its headers."""
+measurable gain. The source is C++17; torch's own default standard (C++20 for torch 2.15) is left in place for
+its headers."""
+HOST_CFLAGS = PORTABLE_CFLAGS + ["-march=native"]
+"""The extension is compiled on the machine that runs it, so it is tuned for that CPU: with AVX2/AVX-512 the
+blending loops run 1.3-1.6x faster than SSE2-only code (`benchmarks/rasterize.py`). A compiler that refuses
+-march=native gets the portable flags instead."""
 
 
 def cache_root() -> Path:
@@ -34,28 +39,48 @@ def cache_root() -> Path:
     return (Path(base) if base else Path.home() / ".cache" / "sadgs") / "extensions"
 
 
-def build_directory() -> Path:
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:12]
+def host_signature() -> str:
+    """The CPU's architecture and instruction-set flags: a host-tuned build is only reused on the same kind of
+    CPU, even when the cache folder is shared between machines (a home directory on NFS)."""
+    signature = platform.machine() + platform.processor()
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            signature += next((line for line in cpuinfo if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    return signature
+
+
+def build_directory(cflags: list[str] = HOST_CFLAGS) -> Path:
+    host = host_signature() if "-march=native" in cflags else ""
+    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode()).hexdigest()[:12]
     return cache_root() / f"rasterize_cpu-torch{torch.__version__.replace('+', '_')}-{digest}"
+
+
+def _build(cflags: list[str]) -> ModuleType:
+    from torch.utils import cpp_extension
+
+    directory = build_directory(cflags)
+    directory.mkdir(parents=True, exist_ok=True)
+    if not any(directory.glob("*.so")):
+        print(f"sadgs: compiling the native CPU rasterizer (once, about a minute) into {directory}", file=sys.stderr)
+    return cpp_extension.load(
+        name="sadgs_rasterize_cpu",
+        sources=[str(SOURCE)],
+        extra_cflags=cflags,
+        extra_ldflags=["-fopenmp"],
+        build_directory=str(directory),
+        verbose=False,
+    )
 
 
 @functools.lru_cache(maxsize=1)
 def _extension() -> Optional[ModuleType]:
-    from torch.utils import cpp_extension
-
-    directory = build_directory()
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        if not any(directory.glob("*.so")):
-            print(f"sadgs: compiling the native CPU rasterizer (once, about a minute) into {directory}", file=sys.stderr)
-        return cpp_extension.load(
-            name="sadgs_rasterize_cpu",
-            sources=[str(SOURCE)],
-            extra_cflags=CFLAGS,
-            extra_ldflags=["-fopenmp"],
-            build_directory=str(directory),
-            verbose=False,
-        )
+        try:
+            return _build(HOST_CFLAGS)
+        except Exception:  # a compiler without -march=native (some clang builds): the portable flags
+            return _build(PORTABLE_CFLAGS)
     except Exception as exc:  # no compiler, no ninja, a read-only cache...: the torch backend still works
         lines = str(exc).strip().splitlines() or [type(exc).__name__]
         reason = next((line.strip() for line in lines if "error" in line.lower()), lines[0])[:300]

@@ -16,6 +16,7 @@
 #include <omp.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -168,13 +169,20 @@ std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::T
     int64_t* off = offsets.data_ptr<int64_t>();
     int64_t total = 0;
     std::vector<int64_t> camera_base(C + 1, 0);
+    // Tile boxes in parallel, once; the counting and filling passes below only read them. An empty box
+    // (x0 == x1) marks a Gaussian that is not drawn.
+    std::vector<std::array<int32_t, 4>> boxes(C * N);
+#pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
+    for (int64_t i = 0; i < C * N; ++i) {
+        int64_t box[4] = {0, 0, 0, 0};
+        if (radius[2 * i] > 0 && radius[2 * i + 1] > 0)
+            tile_box(mean[2 * i], mean[2 * i + 1], radius[2 * i], radius[2 * i + 1], grid, box);
+        boxes[i] = {int32_t(box[0]), int32_t(box[1]), int32_t(box[2]), int32_t(box[3])};
+    }
     for (int64_t c = 0; c < C; ++c) {
         int64_t* counts = off + c * (n_tiles + 1) + 1;
         for (int64_t g = 0; g < N; ++g) {
-            const int64_t i = c * N + g;
-            if (radius[2 * i] <= 0 || radius[2 * i + 1] <= 0) continue;
-            int64_t box[4];
-            tile_box(mean[2 * i], mean[2 * i + 1], radius[2 * i], radius[2 * i + 1], grid, box);
+            const std::array<int32_t, 4>& box = boxes[c * N + g];
             for (int64_t ty = box[2]; ty < box[3]; ++ty)
                 for (int64_t tx = box[0]; tx < box[1]; ++tx) ++counts[ty * grid.tiles_x + tx];
         }
@@ -188,11 +196,8 @@ std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::T
         const int64_t* row = off + c * (n_tiles + 1);
         std::vector<int64_t> cursor(row, row + n_tiles);
         int32_t* out = id + camera_base[c];
-        for (int64_t g = 0; g < N; ++g) {  // ascending ids, so the stable sort below breaks depth ties by id
-            const int64_t i = c * N + g;
-            if (radius[2 * i] <= 0 || radius[2 * i + 1] <= 0) continue;
-            int64_t box[4];
-            tile_box(mean[2 * i], mean[2 * i + 1], radius[2 * i], radius[2 * i + 1], grid, box);
+        for (int64_t g = 0; g < N; ++g) {
+            const std::array<int32_t, 4>& box = boxes[c * N + g];
             for (int64_t ty = box[2]; ty < box[3]; ++ty)
                 for (int64_t tx = box[0]; tx < box[1]; ++tx) out[cursor[ty * grid.tiles_x + tx]++] = int32_t(g);
         }
@@ -200,12 +205,26 @@ std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::T
     // Offsets become absolute positions in `ids`.
     for (int64_t c = 0; c < C; ++c)
         for (int64_t t = 0; t <= n_tiles; ++t) off[c * (n_tiles + 1) + t] += camera_base[c];
-#pragma omp parallel for schedule(dynamic, 4) num_threads(at::get_num_threads())
-    for (int64_t job = 0; job < C * n_tiles; ++job) {
-        const int64_t c = job / n_tiles, t = job % n_tiles;
-        const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
-        const scalar_t* d = depth + c * N;
-        std::stable_sort(id + begin, id + end, [d](int32_t a, int32_t b) { return d[a] < d[b]; });
+    // Sorting (depth, id) pairs by value, ties by id, equals a stable sort of the ascending ids by depth, and
+    // keeps the depths next to the ids instead of loading them through the ids at every comparison.
+    struct Key {
+        scalar_t depth;
+        int32_t id;
+        bool operator<(const Key& other) const { return depth < other.depth || (depth == other.depth && id < other.id); }
+    };
+#pragma omp parallel num_threads(at::get_num_threads())
+    {
+        std::vector<Key> keys;
+#pragma omp for schedule(dynamic, 4)
+        for (int64_t job = 0; job < C * n_tiles; ++job) {
+            const int64_t c = job / n_tiles, t = job % n_tiles;
+            const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
+            const scalar_t* d = depth + c * N;
+            keys.resize(end - begin);
+            for (int64_t k = begin; k < end; ++k) keys[k - begin] = Key{d[id[k]], id[k]};
+            std::sort(keys.begin(), keys.end());
+            for (int64_t k = begin; k < end; ++k) id[k] = keys[k - begin].id;
+        }
     }
     return {offsets, ids};
 }
