@@ -7,7 +7,9 @@
 // Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
 // every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
-// list back to front, recovering T by division, sums each Gaussian's gradient over the tile's pixels and adds
+// list back to front, recovering T by division, keeps per pixel only the scalar dL/dout · (what is blended
+// behind the current fragment) instead of the D channels behind it, sums each Gaussian's gradient over the
+// tile's pixels and adds
 // it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
 // nothing per pixel-Gaussian pair is ever stored.
 
@@ -377,7 +379,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             sink = {copy.data(), copy.data() + 2 * C * N, copy.data() + 5 * C * N, copy.data() + 6 * C * N, false};
         }
         const int64_t Dp = std::max<int64_t>(D, 1);
-        std::vector<scalar_t> T(kTilePixels), S(kTilePixels * Dp), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
+        std::vector<scalar_t> T(kTilePixels), behind(kTilePixels), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
         std::vector<int32_t> last(kTilePixels);
         scalar_t sigma_row[kTile], vis_row[kTile];
 #pragma omp for schedule(dynamic, 1)
@@ -388,7 +390,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             const int64_t begin = off[c * (n_tiles + 1) + t];
             int32_t max_last = 0;
             std::fill(last.begin(), last.end(), 0);
-            std::fill(S.begin(), S.end(), scalar_t(0));
+            std::fill(behind.begin(), behind.end(), scalar_t(0));
             for (int64_t y = y0; y < y1; ++y)
                 for (int64_t x = x0; x < x1; ++x) {
                     const int64_t p = (y - y0) * kTile + (x - x0);
@@ -433,17 +435,18 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                         if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
                         touched = true;
                         const scalar_t ra = scalar_t(1) / (scalar_t(1) - alpha);
-                        T[p] *= ra;  // transmittance in front of this fragment
-                        const scalar_t w = alpha * T[p];
-                        scalar_t g_alpha = gAT[p] * ra;
-                        scalar_t* s = S.data() + p * D;
+                        const scalar_t Tp = T[p] * ra;  // transmittance in front of this fragment
+                        T[p] = Tp;
+                        const scalar_t w = alpha * Tp;
                         const scalar_t* gcp = gC.data() + p * D;
-#pragma omp simd reduction(+ : g_alpha)
-                        for (int64_t d = 0; d < D; ++d) {
-                            g_alpha += gcp[d] * (T[p] * v[d] - s[d] * ra);
-                            gv[d] += w * gcp[d];
-                            s[d] += w * v[d];
-                        }
+                        scalar_t dot = 0;  // dL/dvalue · value of this fragment
+#pragma omp simd reduction(+ : dot)
+                        for (int64_t d = 0; d < D; ++d) dot += gcp[d] * v[d];
+#pragma omp simd
+                        for (int64_t d = 0; d < D; ++d) gv[d] += w * gcp[d];
+                        // d out / d alpha = T v − (what is blended behind) / (1 − alpha), dotted with dL/d out.
+                        const scalar_t g_alpha = gAT[p] * ra + Tp * dot - ra * behind[p];
+                        behind[p] += w * dot;
                         if (raw <= scalar_t(kMaxAlpha)) {
                             const scalar_t g_sigma = -raw * g_alpha;
                             go += vis * g_alpha;
