@@ -4,8 +4,9 @@
 // Semantics are gsplat 1.5.3's classic kernel: alpha = min(0.999, o * exp(-sigma)) at pixel centres (+0.5),
 // fragments with sigma < 0 or alpha < 1/255 skipped, a pixel stops at the first fragment whose
 // T * (1 - alpha) would be <= 1e-4 (that fragment is not blended). Inside a tile the loop runs Gaussian by
-// Gaussian over the pixels of the Gaussian's footprint (the ellipse outside which alpha < 1/255), which gives
-// every pixel exactly the same sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
+// Gaussian over the pixels of the Gaussian's footprint (the bounding box of the ellipse outside which
+// alpha < 1/255), in branch-free SIMD chunks of 8 columns of a row, which gives every pixel exactly the same
+// sequence of fragments as a per-pixel loop. The forward keeps, per pixel, the final
 // transmittance and the number of list entries up to the last blended one; the backward walks each tile's
 // list back to front, recovering T by division, keeps per pixel only the scalar dL/dout · (what is blended
 // behind the current fragment) instead of the D channels behind it, sums each Gaussian's gradient over the
@@ -28,6 +29,7 @@ namespace {
 
 constexpr int kTile = 16;
 constexpr int kTilePixels = kTile * kTile;
+constexpr int kChunk = 8;  // columns per SIMD pass: one AVX2 vector of floats
 constexpr double kAlphaThreshold = 1.0 / 255.0;
 constexpr double kMaxAlpha = 0.999;
 constexpr double kMinTransmittance = 1e-4;
@@ -53,19 +55,10 @@ inline float exp_simd(float x) {
 }
 inline double exp_simd(double x) { return std::exp(x); }
 
-// sigma and exp(-sigma) for the pixels [x_begin, x_end) of row y (at most one tile wide), in one SIMD pass.
+// sigma at the centre of pixel (x, y), given dx = mx - (x + 0.5) and dy = my - (y + 0.5).
 template <typename scalar_t>
-inline void row_falloff(scalar_t mx, scalar_t my, scalar_t ca, scalar_t cb, scalar_t cc, int64_t y, int64_t x_begin,
-                        int64_t x_end, scalar_t* sigma, scalar_t* vis) {
-    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-    const int32_t count = int32_t(x_end - x_begin), first = int32_t(x_begin);
-#pragma omp simd
-    for (int32_t j = 0; j < count; ++j) {
-        const scalar_t dx = mx - (scalar_t(first + j) + scalar_t(0.5));
-        const scalar_t s = scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-        sigma[j] = s;
-        vis[j] = exp_simd(-s);
-    }
+inline scalar_t falloff(scalar_t ca, scalar_t cb, scalar_t cc, scalar_t dx, scalar_t dy) {
+    return scalar_t(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
 }
 
 // Tile lists are in depth order, so each Gaussian's data is a cache miss: fetch a few entries ahead.
@@ -107,58 +100,47 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
     box[3] = clampd(std::ceil(cy + hy), grid.tiles_y);
 }
 
-// The pixels of tile [x0, x1) × [y0, y1) where a Gaussian can reach alpha >= 1/255, row by row: the
-// ellipse sigma <= ln(255 o) (slightly enlarged against rounding), so that alpha is only evaluated where it
-// can matter. Pixels outside it have alpha < 1/255 and are skipped by every backend, so this is exact.
-struct Footprint {
-    int64_t y_begin, y_end;
-    int32_t row_begin[kTile], row_end[kTile];  // columns [row_begin, row_end) of row y_begin + r, absolute
-
-    Footprint(double mx, double my, double a, double b, double c, double opacity, int64_t x0, int64_t x1, int64_t y0,
-              int64_t y1) {
-        y_begin = y0, y_end = y1;
-        if (!(opacity > 0)) {  // alpha is 0 everywhere
-            y_end = y_begin;
-            return;
-        }
-        const double sigma_cut = std::log(255.0 * opacity) + 1e-2;
-        if (sigma_cut < 0) {  // alpha < 1/255 everywhere
-            y_end = y_begin;
-            return;
-        }
+// The pixel box [x_begin, x_end) × [y_begin, y_end) of each Gaussian outside which alpha < 1/255: the bounding
+// box of the ellipse sigma <= ln(255 o) (slightly enlarged against rounding), four int32 per Gaussian. The
+// blending kernels evaluate the box's part of a tile in SIMD chunks of whole rows, where the alpha test itself
+// skips the pixels outside the ellipse, so this is exact. It depends only on the Gaussian: computed once per call.
+template <typename scalar_t>
+std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, int64_t count,
+                                     const Grid& grid) {
+    std::vector<int32_t> boxes(4 * count);
+    // NaN goes to 0: such a Gaussian gets an empty box.
+    auto clamp = [](double v, int64_t hi) { return int32_t(v >= 0 ? (v <= double(hi) ? v : double(hi)) : 0.0); };
+#pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
+    for (int64_t i = 0; i < count; ++i) {
+        const double mx = mean[2 * i], my = mean[2 * i + 1], a = conic[3 * i], b = conic[3 * i + 1], c = conic[3 * i + 2];
+        const double opacity = opac[i];
+        int32_t* box = boxes.data() + 4 * i;
+        box[0] = box[1] = box[2] = box[3] = 0;  // empty: alpha < 1/255 everywhere
+        const double sigma_cut = opacity > 0 ? std::log(255.0 * opacity) + 1e-2 : -1.0;
         const double det = a * c - b * b;
-        if (!(a > 0 && det > 0 && std::isfinite(det))) {  // not positive definite: visit the tile, alpha decides
-            for (int64_t r = 0; r < y1 - y0; ++r) row_begin[r] = int32_t(x0), row_end[r] = int32_t(x1);
-            return;
-        }
-        const double half = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;  // vertical half-extent of the ellipse
-        y_begin = clamp_index(std::ceil(my - half - 0.5), y0, y1);
-        y_end = clamp_index(std::floor(my + half - 0.5) + 1.0, y0, y1);
-        const double inv_a = 1.0 / a, two_cut = 2.0 * sigma_cut;
-        const int32_t rows = int32_t(y_end - y_begin), first = int32_t(y_begin);
-        double lo[kTile], hi[kTile];
-#pragma omp simd
-        for (int32_t r = 0; r < rows; ++r) {
-            const double v = (double(first + r) + 0.5) - my;
-            const double disc = std::max(b * b * v * v - a * (c * v * v - two_cut), 0.0);
-            const double root = std::sqrt(disc);
-            lo[r] = mx + (-b * v - root) * inv_a - 0.5 - 1e-3;
-            hi[r] = mx + (-b * v + root) * inv_a - 0.5 + 1e-3;
-        }
-        for (int32_t r = 0; r < rows; ++r) {
-            row_begin[r] = int32_t(clamp_index(std::ceil(lo[r]), x0, x1));
-            row_end[r] = int32_t(clamp_index(std::floor(hi[r]) + 1.0, x0, x1));
+        if (sigma_cut >= 0 && !(a > 0 && det > 0 && std::isfinite(det))) {  // not positive definite: alpha decides
+            box[1] = int32_t(grid.width), box[3] = int32_t(grid.height);
+        } else if (sigma_cut >= 0) {
+            // Half-extents of the ellipse: sqrt(2 cut c / det) horizontally, sqrt(2 cut a / det) vertically.
+            const double hx = std::sqrt(2.0 * sigma_cut * c / det) + 1e-3, hy = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;
+            box[0] = clamp(std::ceil(mx - hx - 0.5), grid.width);
+            box[1] = clamp(std::floor(mx + hx - 0.5) + 1.0, grid.width);
+            box[2] = clamp(std::ceil(my - hy - 0.5), grid.height);
+            box[3] = clamp(std::floor(my + hy - 0.5) + 1.0, grid.height);
         }
     }
+    return boxes;
+}
 
-    static int64_t clamp_index(double v, int64_t lo, int64_t hi) {
-        return int64_t(std::min(std::max(v, double(lo)), double(hi)));
-    }
-
-    void row(int64_t y, int64_t& begin, int64_t& end) const {
-        begin = row_begin[y - y_begin], end = row_end[y - y_begin];
-    }
-};
+// The part of a footprint box inside tile [x0, x1) × [y0, y1): rows [y_begin, y_end) and tile columns
+// [col_begin, col_end), col_begin rounded down to a multiple of kChunk (aligned SIMD chunks; the row arrays are
+// kTile wide, so a chunk never leaves the tile).
+inline void box_in_tile(const int32_t* box, int64_t x0, int64_t x1, int64_t y0, int64_t y1, int64_t& col_begin,
+                        int64_t& col_end, int64_t& y_begin, int64_t& y_end) {
+    col_begin = (std::max<int64_t>(box[0], x0) - x0) & ~int64_t(kChunk - 1);
+    col_end = std::min<int64_t>(box[1], x1) - x0;
+    y_begin = std::max<int64_t>(box[2], y0), y_end = std::min<int64_t>(box[3], y1);
+}
 
 template <typename scalar_t>
 std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::Tensor& radii, const torch::Tensor& depths,
@@ -247,23 +229,25 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                   const Grid& grid, scalar_t* out_value, scalar_t* out_transmittance, int32_t* out_last,
                   int64_t* blended) {
     const int64_t n_tiles = grid.n_tiles();
+    const std::vector<int32_t> boxes = footprint_boxes(mean, conic, opac, C * N, grid);
     int64_t blended_total = 0;
 #pragma omp parallel num_threads(at::get_num_threads()) reduction(+ : blended_total)
     {
-        std::vector<scalar_t> T(kTilePixels), acc(kTilePixels * std::max<int64_t>(D, 1));
-        std::vector<int32_t> last(kTilePixels);
-        std::vector<char> done(kTilePixels);
-        scalar_t sigma_row[kTile], vis_row[kTile];
+        // Tile state at p = row * 16 + column, so that a chunk is contiguous; the sums are channel-major
+        // (acc[d * 256 + p]), so that a chunk of one channel is a SIMD vector too.
+        std::vector<scalar_t> acc(kTilePixels * std::max<int64_t>(D, 1));
+        alignas(64) scalar_t T[kTilePixels], weight[kChunk];
+        alignas(64) int32_t last[kTilePixels], done[kTilePixels];
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
             const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
             const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
-            std::fill(T.begin(), T.end(), scalar_t(1));
+            std::fill(T, T + kTilePixels, scalar_t(1));
             std::fill(acc.begin(), acc.end(), scalar_t(0));
-            std::fill(last.begin(), last.end(), 0);
-            std::fill(done.begin(), done.end(), 0);
+            std::fill(last, last + kTilePixels, 0);
+            for (int p = 0; p < kTilePixels; ++p) done[p] = x0 + p % kTile >= x1;  // columns past the image edge
             const int64_t active = (x1 - x0) * (y1 - y0);
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
@@ -273,33 +257,47 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
                 const scalar_t o = opac[i];
                 const scalar_t* v = value + i * D;
-                const Footprint foot(mx, my, ca, cb, cc, o, x0, x1, y0, y1);
-                for (int64_t y = foot.y_begin; y < foot.y_end; ++y) {
-                    int64_t x_begin, x_end;
-                    foot.row(y, x_begin, x_end);
-                    if (x_begin >= x_end) continue;
-                    row_falloff(mx, my, ca, cb, cc, y, x_begin, x_end, sigma_row, vis_row);
-                    for (int64_t x = x_begin; x < x_end; ++x) {
-                        const int64_t p = (y - y0) * kTile + (x - x0);
-                        if (done[p]) continue;
-                        const scalar_t sigma = sigma_row[x - x_begin];
-                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), o * vis_row[x - x_begin]);
-                        if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
-                        const scalar_t next_T = T[p] * (scalar_t(1) - alpha);
-                        if (next_T <= scalar_t(kMinTransmittance)) {
-                            done[p] = 1;
-                            ++n_done;
-                            continue;
+                const int32_t entry = int32_t(k - begin + 1);
+                int64_t col_begin, col_end, y_begin, y_end;
+                box_in_tile(boxes.data() + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
+                for (int64_t y = y_begin; y < y_end; ++y)
+                    for (int64_t col = col_begin; col < col_end; col += kChunk) {
+                        const int64_t p0 = (y - y0) * kTile + col;
+                        scalar_t* Tr = T + p0;
+                        int32_t *last_r = last + p0, *done_r = done + p0;
+                        const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+                        uint32_t blend_bits = 0, stop_bits = 0;
+                        // A chunk of the row at once, branch-free: a fragment with sigma < 0 or alpha < 1/255 is
+                        // skipped, one that would bring T to <= 1e-4 stops its pixel without being blended.
+#pragma omp simd reduction(| : blend_bits, stop_bits)
+                        for (int32_t j = 0; j < kChunk; ++j) {
+                            const scalar_t dx = mx - (scalar_t(int32_t(x0 + col) + j) + scalar_t(0.5));
+                            const scalar_t sigma = falloff(ca, cb, cc, dx, dy);
+                            const scalar_t raw = o * exp_simd(-sigma);
+                            const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
+                            // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
+                            const bool live = (done_r[j] == 0) & (sigma >= 0) & (raw >= scalar_t(kAlphaThreshold));
+                            const scalar_t next_T = Tr[j] * (scalar_t(1) - alpha);
+                            const bool stop = live & (next_T <= scalar_t(kMinTransmittance));
+                            const bool blend = live & !stop;
+                            weight[j] = blend ? alpha * Tr[j] : scalar_t(0);
+                            Tr[j] = blend ? next_T : Tr[j];
+                            last_r[j] = blend ? entry : last_r[j];
+                            done_r[j] = stop ? 1 : done_r[j];
+                            blend_bits |= uint32_t(blend) << j;
+                            stop_bits |= uint32_t(stop) << j;
                         }
-                        const scalar_t w = alpha * T[p];
-                        scalar_t* a = acc.data() + p * D;
+                        n_done += __builtin_popcount(stop_bits);
+                        if (blend_bits == 0) continue;
+                        blended_total += __builtin_popcount(blend_bits);
+                        for (int64_t d = 0; d < D; ++d) {
+                            const scalar_t vd = v[d];
+                            scalar_t* a = acc.data() + d * kTilePixels + p0;
+                            // Blended fragments have weight > 0; selecting keeps an infinite value out of the others.
 #pragma omp simd
-                        for (int64_t d = 0; d < D; ++d) a[d] += w * v[d];
-                        T[p] = next_T;
-                        last[p] = int32_t(k - begin + 1);
-                        ++blended_total;
+                            for (int32_t j = 0; j < kChunk; ++j) a[j] += weight[j] != 0 ? weight[j] * vd : scalar_t(0);
+                        }
                     }
-                }
             }
             for (int64_t y = y0; y < y1; ++y)
                 for (int64_t x = x0; x < x1; ++x) {
@@ -307,7 +305,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                     const int64_t pix = (c * grid.height + y) * grid.width + x;
                     out_transmittance[pix] = T[p];
                     out_last[pix] = last[p];
-                    for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[p * D + d];
+                    for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[d * kTilePixels + p];
                 }
         }
     }
@@ -364,6 +362,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles();
+    const std::vector<int32_t> boxes = footprint_boxes(mean, conic, opac, C * N, grid);
     const int threads = std::max(1, at::get_num_threads());
     const int64_t per_copy = C * N * (6 + D);
     const bool private_copies =
@@ -379,9 +378,17 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             sink = {copy.data(), copy.data() + 2 * C * N, copy.data() + 5 * C * N, copy.data() + 6 * C * N, false};
         }
         const int64_t Dp = std::max<int64_t>(D, 1);
-        std::vector<scalar_t> T(kTilePixels), behind(kTilePixels), gC(kTilePixels * Dp), gAT(kTilePixels), gv(Dp);
-        std::vector<int32_t> last(kTilePixels);
-        scalar_t sigma_row[kTile], vis_row[kTile];
+        // Tile state at p = row * 16 + column, so that a chunk is contiguous; dL/d out is channel-major
+        // (gC[d * 256 + p]), so that a chunk of one channel is a SIMD vector too. A Gaussian's gradient is summed
+        // per lane over its chunks, then over the lanes.
+        std::vector<scalar_t> gC(kTilePixels * Dp), lane_gv(kChunk * Dp);
+        alignas(64) scalar_t T[kTilePixels], behind[kTilePixels], gAT[kTilePixels];
+        alignas(64) int32_t last[kTilePixels];
+        alignas(64) scalar_t weight[kChunk], ra[kChunk], T_front[kChunk], raw[kChunk], vis[kChunk], dot[kChunk];
+        alignas(64) int32_t geometric[kChunk];
+        alignas(64) scalar_t lane_gmx[kChunk], lane_gmy[kChunk], lane_ga[kChunk], lane_gb[kChunk], lane_gc[kChunk],
+            lane_go[kChunk];
+        std::vector<scalar_t> gv(Dp);
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
@@ -389,8 +396,12 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
             const int64_t begin = off[c * (n_tiles + 1) + t];
             int32_t max_last = 0;
-            std::fill(last.begin(), last.end(), 0);
-            std::fill(behind.begin(), behind.end(), scalar_t(0));
+            // Pixels outside the image keep last = 0 (never valid) and finite values that the SIMD rows read.
+            std::fill(last, last + kTilePixels, 0);
+            std::fill(T, T + kTilePixels, scalar_t(1));
+            std::fill(gAT, gAT + kTilePixels, scalar_t(0));
+            std::fill(behind, behind + kTilePixels, scalar_t(0));
+            std::fill(gC.begin(), gC.end(), scalar_t(0));
             for (int64_t y = y0; y < y1; ++y)
                 for (int64_t x = x0; x < x1; ++x) {
                     const int64_t p = (y - y0) * kTile + (x - x0);
@@ -399,8 +410,8 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     gAT[p] = grad_alpha[pix] * transmittance[pix];  // d(1 - T_final)/d alpha_i = T_final / (1 - alpha_i)
                     last[p] = last_in[pix];
                     max_last = std::max(max_last, last[p]);
-                    for (int64_t d = 0; d + 1 < D; ++d) gC[p * D + d] = grad_leading[pix * (D - 1) + d];
-                    if (D > 0) gC[p * D + D - 1] = grad_last[pix];
+                    for (int64_t d = 0; d + 1 < D; ++d) gC[d * kTilePixels + p] = grad_leading[pix * (D - 1) + d];
+                    if (D > 0) gC[(D - 1) * kTilePixels + p] = grad_last[pix];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
                 if (kk >= kPrefetchAhead) {
@@ -410,55 +421,90 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                 }
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
+                int64_t col_begin, col_end, y_begin, y_end;
+                box_in_tile(boxes.data() + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
+                if (y_begin >= y_end || col_begin >= col_end) continue;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
                 const scalar_t o = opac[i];
                 const scalar_t* v = value + i * D;
-                const Footprint foot(mx, my, ca, cb, cc, o, x0, x1, y0, y1);
-                scalar_t gmx = 0, gmy = 0, ga = 0, gb = 0, gc = 0, go = 0;
-                std::fill(gv.begin(), gv.end(), scalar_t(0));
+                const int32_t entry = int32_t(kk);
                 bool touched = false;
-                for (int64_t y = foot.y_begin; y < foot.y_end; ++y) {
-                    const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
-                    int64_t x_begin, x_end;
-                    foot.row(y, x_begin, x_end);
-                    if (x_begin >= x_end) continue;
-                    row_falloff(mx, my, ca, cb, cc, y, x_begin, x_end, sigma_row, vis_row);
-                    for (int64_t x = x_begin; x < x_end; ++x) {
-                        const int64_t p = (y - y0) * kTile + (x - x0);
-                        if (kk >= last[p]) continue;
-                        const scalar_t dx = mx - (scalar_t(x) + scalar_t(0.5));
-                        const scalar_t sigma = sigma_row[x - x_begin];
-                        const scalar_t vis = vis_row[x - x_begin];
-                        const scalar_t raw = o * vis;
-                        const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
-                        if (sigma < 0 || alpha < scalar_t(kAlphaThreshold)) continue;
-                        touched = true;
-                        const scalar_t ra = scalar_t(1) / (scalar_t(1) - alpha);
-                        const scalar_t Tp = T[p] * ra;  // transmittance in front of this fragment
-                        T[p] = Tp;
-                        const scalar_t w = alpha * Tp;
-                        const scalar_t* gcp = gC.data() + p * D;
-                        scalar_t dot = 0;  // dL/dvalue · value of this fragment
-#pragma omp simd reduction(+ : dot)
-                        for (int64_t d = 0; d < D; ++d) dot += gcp[d] * v[d];
+                for (int64_t y = y_begin; y < y_end; ++y)
+                    for (int64_t col = col_begin; col < col_end; col += kChunk) {
+                        const int64_t p0 = (y - y0) * kTile + col;
+                        scalar_t *Tr = T + p0, *behind_r = behind + p0;
+                        const scalar_t* gAT_r = gAT + p0;
+                        const int32_t* last_r = last + p0;
+                        const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
+                        uint32_t valid_bits = 0;
+                        // The fragments of this chunk that the forward blended, and T in front of them (by division).
+#pragma omp simd reduction(| : valid_bits)
+                        for (int32_t j = 0; j < kChunk; ++j) {
+                            const scalar_t dx = mx - (scalar_t(int32_t(x0 + col) + j) + scalar_t(0.5));
+                            const scalar_t sigma = falloff(ca, cb, cc, dx, dy);
+                            vis[j] = exp_simd(-sigma);
+                            raw[j] = o * vis[j];
+                            const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw[j]);
+                            // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
+                            const bool ok = (entry < last_r[j]) & (sigma >= 0) & (raw[j] >= scalar_t(kAlphaThreshold));
+                            ra[j] = scalar_t(1) / (scalar_t(1) - alpha);
+                            T_front[j] = Tr[j] * ra[j];
+                            Tr[j] = ok ? T_front[j] : Tr[j];
+                            weight[j] = ok ? alpha * T_front[j] : scalar_t(0);
+                            // Where o · exp(-sigma) was clamped to 0.999, alpha does not depend on the Gaussian.
+                            geometric[j] = ok & (raw[j] <= scalar_t(kMaxAlpha));
+                            dot[j] = 0;
+                            valid_bits |= uint32_t(ok) << j;
+                        }
+                        if (valid_bits == 0) continue;
+                        if (!touched) {
+                            touched = true;
+                            std::fill(lane_gv.begin(), lane_gv.end(), scalar_t(0));
+                            for (int32_t j = 0; j < kChunk; ++j)
+                                lane_gmx[j] = lane_gmy[j] = lane_ga[j] = lane_gb[j] = lane_gc[j] = lane_go[j] = 0;
+                        }
+                        // dot = dL/d out · value per pixel; dL/d value += weight · dL/d out (weight is 0 where not valid).
+                        for (int64_t d = 0; d < D; ++d) {
+                            const scalar_t vd = v[d];
+                            const scalar_t* gc_d = gC.data() + d * kTilePixels + p0;
+                            scalar_t* gv_d = lane_gv.data() + d * kChunk;
 #pragma omp simd
-                        for (int64_t d = 0; d < D; ++d) gv[d] += w * gcp[d];
-                        // d out / d alpha = T v − (what is blended behind) / (1 − alpha), dotted with dL/d out.
-                        const scalar_t g_alpha = gAT[p] * ra + Tp * dot - ra * behind[p];
-                        behind[p] += w * dot;
-                        if (raw <= scalar_t(kMaxAlpha)) {
-                            const scalar_t g_sigma = -raw * g_alpha;
-                            go += vis * g_alpha;
-                            ga += scalar_t(0.5) * g_sigma * dx * dx;
-                            gb += g_sigma * dx * dy;
-                            gc += scalar_t(0.5) * g_sigma * dy * dy;
-                            gmx += g_sigma * (ca * dx + cb * dy);
-                            gmy += g_sigma * (cb * dx + cc * dy);
+                            for (int32_t j = 0; j < kChunk; ++j) {
+                                dot[j] += gc_d[j] * vd;
+                                gv_d[j] += weight[j] * gc_d[j];
+                            }
+                        }
+#pragma omp simd
+                        for (int32_t j = 0; j < kChunk; ++j) {
+                            const scalar_t dx = mx - (scalar_t(int32_t(x0 + col) + j) + scalar_t(0.5));
+                            // d out / d alpha = T v − (what is blended behind) / (1 − alpha), dotted with dL/d out.
+                            const scalar_t g_alpha = gAT_r[j] * ra[j] + T_front[j] * dot[j] - ra[j] * behind_r[j];
+                            behind_r[j] += weight[j] != 0 ? weight[j] * dot[j] : scalar_t(0);  // weight > 0 where valid
+                            // Zeros elsewhere (dx, dy are finite: the tile is within the Gaussian's radius).
+                            const scalar_t g_vis = geometric[j] ? g_alpha : scalar_t(0);
+                            const scalar_t g_sigma = -raw[j] * g_vis;
+                            lane_go[j] += vis[j] * g_vis;
+                            lane_ga[j] += scalar_t(0.5) * g_sigma * dx * dx;
+                            lane_gb[j] += g_sigma * dx * dy;
+                            lane_gc[j] += scalar_t(0.5) * g_sigma * dy * dy;
+                            lane_gmx[j] += g_sigma * (ca * dx + cb * dy);
+                            lane_gmy[j] += g_sigma * (cb * dx + cc * dy);
                         }
                     }
-                }
                 if (!touched) continue;
+                scalar_t gmx = 0, gmy = 0, ga = 0, gb = 0, gc = 0, go = 0;
+#pragma omp simd reduction(+ : gmx, gmy, ga, gb, gc, go)
+                for (int32_t j = 0; j < kChunk; ++j) {
+                    gmx += lane_gmx[j], gmy += lane_gmy[j], ga += lane_ga[j];
+                    gb += lane_gb[j], gc += lane_gc[j], go += lane_go[j];
+                }
+                for (int64_t d = 0; d < D; ++d) {
+                    scalar_t sum = 0;
+#pragma omp simd reduction(+ : sum)
+                    for (int32_t j = 0; j < kChunk; ++j) sum += lane_gv[d * kChunk + j];
+                    gv[d] = sum;
+                }
                 sink.add(sink.mean + 2 * i, gmx);
                 sink.add(sink.mean + 2 * i + 1, gmy);
                 sink.add(sink.conic + 3 * i, ga);
