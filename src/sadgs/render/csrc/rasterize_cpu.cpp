@@ -66,7 +66,8 @@ constexpr int64_t kPrefetchAhead = 4;
 
 template <typename scalar_t>
 inline void prefetch_gaussian(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
-                              int64_t i, int64_t D) {
+                              const int32_t* boxes, int64_t i, int64_t D) {
+    __builtin_prefetch(boxes + 4 * i);
     __builtin_prefetch(mean + 2 * i);
     __builtin_prefetch(conic + 3 * i);
     __builtin_prefetch(opac + i);
@@ -251,7 +252,8 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             const int64_t active = (x1 - x0) * (y1 - y0);
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
-                if (k + kPrefetchAhead < end) prefetch_gaussian(mean, conic, opac, value, c * N + id[k + kPrefetchAhead], D);
+                if (k + kPrefetchAhead < end)
+                    prefetch_gaussian(mean, conic, opac, value, boxes.data(), c * N + id[k + kPrefetchAhead], D);
                 const int64_t i = c * N + id[k];
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
@@ -416,7 +418,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
                 if (kk >= kPrefetchAhead) {
                     const int64_t ahead = c * N + id[begin + kk - kPrefetchAhead];
-                    prefetch_gaussian(mean, conic, opac, value, ahead, D);
+                    prefetch_gaussian(mean, conic, opac, value, boxes.data(), ahead, D);
                     prefetch_for_write(sink.mean, sink.conic, sink.opac, sink.value, ahead, D);
                 }
                 const int64_t g = id[begin + kk];
