@@ -278,14 +278,18 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                             const scalar_t raw = o * exp_simd(-sigma);
                             const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
                             // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
-                            const bool live = (done_r[j] == 0) & (sigma >= 0) & (raw >= scalar_t(kAlphaThreshold));
-                            const scalar_t next_T = Tr[j] * (scalar_t(1) - alpha);
+                            // Loaded once and always stored back: GCC would make masked stores of `x = c ? y : x`,
+                            // behind a branch on the mask.
+                            const scalar_t T_old = Tr[j];
+                            const int32_t last_old = last_r[j], done_old = done_r[j];
+                            const bool live = (done_old == 0) & (sigma >= 0) & (raw >= scalar_t(kAlphaThreshold));
+                            const scalar_t next_T = T_old * (scalar_t(1) - alpha);
                             const bool stop = live & (next_T <= scalar_t(kMinTransmittance));
                             const bool blend = live & !stop;
-                            weight[j] = blend ? alpha * Tr[j] : scalar_t(0);
-                            Tr[j] = blend ? next_T : Tr[j];
-                            last_r[j] = blend ? entry : last_r[j];
-                            done_r[j] = stop ? 1 : done_r[j];
+                            weight[j] = blend ? alpha * T_old : scalar_t(0);
+                            Tr[j] = blend ? next_T : T_old;
+                            last_r[j] = blend ? entry : last_old;
+                            done_r[j] = done_old | int32_t(stop);
                             blend_bits |= uint32_t(blend) << j;
                             stop_bits |= uint32_t(stop) << j;
                         }
@@ -451,8 +455,9 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                             // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
                             const bool ok = (entry < last_r[j]) & (sigma >= 0) & (raw[j] >= scalar_t(kAlphaThreshold));
                             ra[j] = scalar_t(1) / (scalar_t(1) - alpha);
-                            T_front[j] = Tr[j] * ra[j];
-                            Tr[j] = ok ? T_front[j] : Tr[j];
+                            const scalar_t T_old = Tr[j];  // loaded once: no masked store (see the forward)
+                            T_front[j] = T_old * ra[j];
+                            Tr[j] = ok ? T_front[j] : T_old;
                             weight[j] = ok ? alpha * T_front[j] : scalar_t(0);
                             // Where o · exp(-sigma) was clamped to 0.999, alpha does not depend on the Gaussian.
                             geometric[j] = ok & (raw[j] <= scalar_t(kMaxAlpha));
