@@ -28,8 +28,10 @@
 namespace {
 
 constexpr int kTile = 16;
-constexpr int kTilePixels = kTile * kTile;
 constexpr int kChunk = 8;  // columns per SIMD pass: one AVX2 vector of floats
+// Tile arrays pad each row with kChunk columns (never blended), so that a chunk may start at any column.
+constexpr int kRowStride = kTile + kChunk;
+constexpr int kTileCells = kTile * kRowStride;
 constexpr double kAlphaThreshold = 1.0 / 255.0;
 constexpr double kMaxAlpha = 0.999;
 constexpr double kMinTransmittance = 1e-4;
@@ -133,12 +135,11 @@ std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic
     return boxes;
 }
 
-// The part of a footprint box inside tile [x0, x1) × [y0, y1): rows [y_begin, y_end) and tile columns
-// [col_begin, col_end), col_begin rounded down to a multiple of kChunk (aligned SIMD chunks; the row arrays are
-// kTile wide, so a chunk never leaves the tile).
+// The part of a footprint box inside tile [x0, x1) × [y0, y1): rows [y_begin, y_end), tile columns
+// [col_begin, col_end).
 inline void box_in_tile(const int32_t* box, int64_t x0, int64_t x1, int64_t y0, int64_t y1, int64_t& col_begin,
                         int64_t& col_end, int64_t& y_begin, int64_t& y_end) {
-    col_begin = (std::max<int64_t>(box[0], x0) - x0) & ~int64_t(kChunk - 1);
+    col_begin = std::max<int64_t>(box[0], x0) - x0;
     col_end = std::min<int64_t>(box[1], x1) - x0;
     y_begin = std::max<int64_t>(box[2], y0), y_end = std::min<int64_t>(box[3], y1);
 }
@@ -234,21 +235,21 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
     int64_t blended_total = 0;
 #pragma omp parallel num_threads(at::get_num_threads()) reduction(+ : blended_total)
     {
-        // Tile state at p = row * 16 + column, so that a chunk is contiguous; the sums are channel-major
-        // (acc[d * 256 + p]), so that a chunk of one channel is a SIMD vector too.
-        std::vector<scalar_t> acc(kTilePixels * std::max<int64_t>(D, 1));
-        alignas(64) scalar_t T[kTilePixels], weight[kChunk];
-        alignas(64) int32_t last[kTilePixels], done[kTilePixels];
+        // Tile state at p = row * kRowStride + column, so that a chunk is contiguous; the sums are channel-major
+        // (acc[d * kTileCells + p]), so that a chunk of one channel is a SIMD vector too.
+        std::vector<scalar_t> acc(kTileCells * std::max<int64_t>(D, 1));
+        alignas(64) scalar_t T[kTileCells], weight[kChunk];
+        alignas(64) int32_t last[kTileCells], done[kTileCells];
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
             const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
             const int64_t begin = off[c * (n_tiles + 1) + t], end = off[c * (n_tiles + 1) + t + 1];
-            std::fill(T, T + kTilePixels, scalar_t(1));
+            std::fill(T, T + kTileCells, scalar_t(1));
             std::fill(acc.begin(), acc.end(), scalar_t(0));
-            std::fill(last, last + kTilePixels, 0);
-            for (int p = 0; p < kTilePixels; ++p) done[p] = x0 + p % kTile >= x1;  // columns past the image edge
+            std::fill(last, last + kTileCells, 0);
+            for (int p = 0; p < kTileCells; ++p) done[p] = x0 + p % kRowStride >= x1;  // columns past the image edge
             const int64_t active = (x1 - x0) * (y1 - y0);
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
@@ -264,7 +265,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 box_in_tile(boxes.data() + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
                 for (int64_t y = y_begin; y < y_end; ++y)
                     for (int64_t col = col_begin; col < col_end; col += kChunk) {
-                        const int64_t p0 = (y - y0) * kTile + col;
+                        const int64_t p0 = (y - y0) * kRowStride + col;
                         scalar_t* Tr = T + p0;
                         int32_t *last_r = last + p0, *done_r = done + p0;
                         const scalar_t dy = my - (scalar_t(y) + scalar_t(0.5));
@@ -298,7 +299,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                         blended_total += __builtin_popcount(blend_bits);
                         for (int64_t d = 0; d < D; ++d) {
                             const scalar_t vd = v[d];
-                            scalar_t* a = acc.data() + d * kTilePixels + p0;
+                            scalar_t* a = acc.data() + d * kTileCells + p0;
                             // Blended fragments have weight > 0; selecting keeps an infinite value out of the others.
 #pragma omp simd
                             for (int32_t j = 0; j < kChunk; ++j) a[j] += weight[j] != 0 ? weight[j] * vd : scalar_t(0);
@@ -307,11 +308,11 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             }
             for (int64_t y = y0; y < y1; ++y)
                 for (int64_t x = x0; x < x1; ++x) {
-                    const int64_t p = (y - y0) * kTile + (x - x0);
+                    const int64_t p = (y - y0) * kRowStride + (x - x0);
                     const int64_t pix = (c * grid.height + y) * grid.width + x;
                     out_transmittance[pix] = T[p];
                     out_last[pix] = last[p];
-                    for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[d * kTilePixels + p];
+                    for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[d * kTileCells + p];
                 }
         }
     }
@@ -384,12 +385,12 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             sink = {copy.data(), copy.data() + 2 * C * N, copy.data() + 5 * C * N, copy.data() + 6 * C * N, false};
         }
         const int64_t Dp = std::max<int64_t>(D, 1);
-        // Tile state at p = row * 16 + column, so that a chunk is contiguous; dL/d out is channel-major
-        // (gC[d * 256 + p]), so that a chunk of one channel is a SIMD vector too. A Gaussian's gradient is summed
+        // Tile state at p = row * kRowStride + column, so that a chunk is contiguous; dL/d out is channel-major
+        // (gC[d * kTileCells + p]), so that a chunk of one channel is a SIMD vector too. A Gaussian's gradient is summed
         // per lane over its chunks, then over the lanes.
-        std::vector<scalar_t> gC(kTilePixels * Dp), lane_gv(kChunk * Dp);
-        alignas(64) scalar_t T[kTilePixels], behind[kTilePixels], gAT[kTilePixels];
-        alignas(64) int32_t last[kTilePixels];
+        std::vector<scalar_t> gC(kTileCells * Dp), lane_gv(kChunk * Dp);
+        alignas(64) scalar_t T[kTileCells], behind[kTileCells], gAT[kTileCells];
+        alignas(64) int32_t last[kTileCells];
         alignas(64) scalar_t weight[kChunk], ra[kChunk], T_front[kChunk], raw[kChunk], vis[kChunk], dot[kChunk];
         alignas(64) int32_t geometric[kChunk];
         alignas(64) scalar_t lane_gmx[kChunk], lane_gmy[kChunk], lane_ga[kChunk], lane_gb[kChunk], lane_gc[kChunk],
@@ -403,21 +404,21 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             const int64_t begin = off[c * (n_tiles + 1) + t];
             int32_t max_last = 0;
             // Pixels outside the image keep last = 0 (never valid) and finite values that the SIMD rows read.
-            std::fill(last, last + kTilePixels, 0);
-            std::fill(T, T + kTilePixels, scalar_t(1));
-            std::fill(gAT, gAT + kTilePixels, scalar_t(0));
-            std::fill(behind, behind + kTilePixels, scalar_t(0));
+            std::fill(last, last + kTileCells, 0);
+            std::fill(T, T + kTileCells, scalar_t(1));
+            std::fill(gAT, gAT + kTileCells, scalar_t(0));
+            std::fill(behind, behind + kTileCells, scalar_t(0));
             std::fill(gC.begin(), gC.end(), scalar_t(0));
             for (int64_t y = y0; y < y1; ++y)
                 for (int64_t x = x0; x < x1; ++x) {
-                    const int64_t p = (y - y0) * kTile + (x - x0);
+                    const int64_t p = (y - y0) * kRowStride + (x - x0);
                     const int64_t pix = (c * grid.height + y) * grid.width + x;
                     T[p] = transmittance[pix];
                     gAT[p] = grad_alpha[pix] * transmittance[pix];  // d(1 - T_final)/d alpha_i = T_final / (1 - alpha_i)
                     last[p] = last_in[pix];
                     max_last = std::max(max_last, last[p]);
-                    for (int64_t d = 0; d + 1 < D; ++d) gC[d * kTilePixels + p] = grad_leading[pix * (D - 1) + d];
-                    if (D > 0) gC[(D - 1) * kTilePixels + p] = grad_last[pix];
+                    for (int64_t d = 0; d + 1 < D; ++d) gC[d * kTileCells + p] = grad_leading[pix * (D - 1) + d];
+                    if (D > 0) gC[(D - 1) * kTileCells + p] = grad_last[pix];
                 }
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
                 if (kk >= kPrefetchAhead) {
@@ -438,7 +439,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                 bool touched = false;
                 for (int64_t y = y_begin; y < y_end; ++y)
                     for (int64_t col = col_begin; col < col_end; col += kChunk) {
-                        const int64_t p0 = (y - y0) * kTile + col;
+                        const int64_t p0 = (y - y0) * kRowStride + col;
                         scalar_t *Tr = T + p0, *behind_r = behind + p0;
                         const scalar_t* gAT_r = gAT + p0;
                         const int32_t* last_r = last + p0;
@@ -474,7 +475,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                         // dot = dL/d out · value per pixel; dL/d value += weight · dL/d out (weight is 0 where not valid).
                         for (int64_t d = 0; d < D; ++d) {
                             const scalar_t vd = v[d];
-                            const scalar_t* gc_d = gC.data() + d * kTilePixels + p0;
+                            const scalar_t* gc_d = gC.data() + d * kTileCells + p0;
                             scalar_t* gv_d = lane_gv.data() + d * kChunk;
 #pragma omp simd
                             for (int32_t j = 0; j < kChunk; ++j) {
