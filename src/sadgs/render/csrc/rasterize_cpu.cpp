@@ -105,8 +105,9 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
 
 // The pixel box [x_begin, x_end) × [y_begin, y_end) of each Gaussian outside which alpha < 1/255: the bounding
 // box of the ellipse sigma <= ln(255 o) (slightly enlarged against rounding), four int32 per Gaussian. The
-// blending kernels evaluate the box's part of a tile in SIMD chunks of whole rows, where the alpha test itself
-// skips the pixels outside the ellipse, so this is exact. It depends only on the Gaussian: computed once per call.
+// blending kernels evaluate the box's part of a tile in SIMD chunks of kChunk columns of a row, where the alpha
+// test itself skips the pixels outside the ellipse, so this is exact. It depends only on the Gaussian: computed
+// once per call instead of once per tile.
 template <typename scalar_t>
 std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, int64_t count,
                                      const Grid& grid) {
@@ -125,7 +126,8 @@ std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic
             box[1] = int32_t(grid.width), box[3] = int32_t(grid.height);
         } else if (sigma_cut >= 0) {
             // Half-extents of the ellipse: sqrt(2 cut c / det) horizontally, sqrt(2 cut a / det) vertically.
-            const double hx = std::sqrt(2.0 * sigma_cut * c / det) + 1e-3, hy = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;
+            const double hx = std::sqrt(2.0 * sigma_cut * c / det) + 1e-3;
+            const double hy = std::sqrt(2.0 * sigma_cut * a / det) + 1e-3;
             box[0] = clamp(std::ceil(mx - hx - 0.5), grid.width);
             box[1] = clamp(std::floor(mx + hx - 0.5) + 1.0, grid.width);
             box[2] = clamp(std::ceil(my - hy - 0.5), grid.height);
@@ -278,11 +280,11 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                             const scalar_t sigma = falloff(ca, cb, cc, dx, dy);
                             const scalar_t raw = o * exp_simd(-sigma);
                             const scalar_t alpha = std::min(scalar_t(kMaxAlpha), raw);
-                            // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
                             // Loaded once and always stored back: GCC would make masked stores of `x = c ? y : x`,
                             // behind a branch on the mask.
                             const scalar_t T_old = Tr[j];
                             const int32_t last_old = last_r[j], done_old = done_r[j];
+                            // alpha >= 1/255 exactly when raw >= 1/255; testing raw keeps GCC's vectoriser happy.
                             const bool live = (done_old == 0) & (sigma >= 0) & (raw >= scalar_t(kAlphaThreshold));
                             const scalar_t next_T = T_old * (scalar_t(1) - alpha);
                             const bool stop = live & (next_T <= scalar_t(kMinTransmittance));
@@ -403,7 +405,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
             const int64_t begin = off[c * (n_tiles + 1) + t];
             int32_t max_last = 0;
-            // Pixels outside the image keep last = 0 (never valid) and finite values that the SIMD rows read.
+            // Pixels outside the image (and the padding) keep last = 0 (never valid) and finite values for the SIMD chunks.
             std::fill(last, last + kTileCells, 0);
             std::fill(T, T + kTileCells, scalar_t(1));
             std::fill(gAT, gAT + kTileCells, scalar_t(0));
@@ -489,9 +491,11 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                             // d out / d alpha = T v − (what is blended behind) / (1 − alpha), dotted with dL/d out.
                             const scalar_t g_alpha = gAT_r[j] * ra[j] + T_front[j] * dot[j] - ra[j] * behind_r[j];
                             behind_r[j] += weight[j] != 0 ? weight[j] * dot[j] : scalar_t(0);  // weight > 0 where valid
-                            // Zeros elsewhere (dx, dy are finite: the tile is within the Gaussian's radius).
+                            // Zeros elsewhere, selected (raw may be huge there); the sums below multiply them by
+                            // finite factors (the tile is within the Gaussian's radius, so dx, dy are not huge).
+                            // Selecting each sum instead stops GCC from vectorising this loop.
                             const scalar_t g_vis = geometric[j] ? g_alpha : scalar_t(0);
-                            const scalar_t g_sigma = -raw[j] * g_vis;
+                            const scalar_t g_sigma = geometric[j] ? -raw[j] * g_alpha : scalar_t(0);
                             lane_go[j] += vis[j] * g_vis;
                             lane_ga[j] += scalar_t(0.5) * g_sigma * dx * dx;
                             lane_gb[j] += g_sigma * dx * dy;
