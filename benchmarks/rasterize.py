@@ -136,7 +136,7 @@ def main() -> None:
     parser.add_argument("--height", type=int)
     parser.add_argument("--gaussians", type=int)
     parser.add_argument("--channels", type=int, default=17)
-    parser.add_argument("--repeats", type=int, default=0, help="timed runs per case (default: 3 for cpu, 1 for torch)")
+    parser.add_argument("--repeats", type=int, default=0, help="timed runs per case, best kept (default: 5 for cpu, 2 for torch: torch's first run pays its allocator warm-up, 30-50%% of a run)")
     parser.add_argument("--threads", type=int, default=0, help="torch / OpenMP threads (default: torch's default)")
     parser.add_argument("--torch-all", action="store_true", help="also run torch on the cases beyond 256²/50k")
     args = parser.parse_args()
@@ -148,7 +148,7 @@ def main() -> None:
         width = args.width or 256
         height = args.height or width
         n = args.gaussians or 50_000
-        repeats = args.repeats or (3 if backend == "cpu" else 1)
+        repeats = args.repeats or (5 if backend == "cpu" else 2)
         print(json.dumps(run_case(backend, width, height, n, args.channels, repeats)), flush=True)
         return
     for size in SIZES:
