@@ -126,3 +126,19 @@ def test_variant_folder_links_the_base_stages(tmp_path):
     assert run.root.name == "sad_gsfl_w_o_gate_2"
     assert run.is_complete("geometry") and run.is_complete("priors") and not run.is_complete("semantic")
     assert run.data_path() == tmp_path.resolve()
+
+
+def test_anchor_oracle_benchmark_scores_exact_anchor_maps(demo_dir):
+    """benchmarks/anchor_oracle.py on the toy demo: one JSON line per background target, every query scored."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "anchor_oracle.py"
+    done = subprocess.run([sys.executable, str(script), str(demo_dir), "--frames", "all", "--backgrounds", "canonical-mean",
+                           "background"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = [json.loads(line) for line in done.stdout.splitlines()]
+    assert [line["background"] for line in lines] == ["canonical-mean", "background"]
+    labelled = json.loads((demo_dir / "eval" / "lerf-ovs.json").read_text())["per_category"]
+    for line in lines:
+        assert set(line["per_query"]) >= set(labelled) and 0.0 < line["miou"] <= 100.0

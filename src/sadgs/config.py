@@ -157,9 +157,9 @@ class SemanticConfig:
     is compared. The canonical phrases' mean (the previous target) loses every pairwise softmax by the widest
     margin, which pushes that floor so far down that a similar object (the blue mug for "red mug", the apples
     for "orange") lands above the protocols' 0.7 cut. The word "background" keeps the background below every
-    object query yet closer to them: with each labelled pixel carrying its object's anchor exactly (demo
-    scene, MiniLM, T = 1, the training views), LERF-OVS mIoU is 80.1% against 74.5% for the canonical mean
-    ("the floor" 80.1%, "a wall" 79.7%, "a wooden table" 79.2%)."""
+    object query yet closer to them: with each labelled pixel carrying its object's anchor exactly
+    (`benchmarks/anchor_oracle.py`: demo scene, MiniLM, T = 1, the training views), LERF-OVS mIoU is 80.1%
+    against 74.5% for the canonical mean ("the floor" 80.0%, "a wall" 79.6%, "a wooden table" 79.2%)."""
     background_samples: int = 4096
     """Background pixels drawn (uniformly, with replacement) per iteration for that term: an unbiased mean
     at a fixed cost, instead of running φ on the whole background."""
