@@ -2,9 +2,10 @@
 
 Every labelled pixel gets its object's anchor exactly (the normalised sum of the anchors of the object's
 tracks, from the synthetic scene's `ground_truth/tracks.json`), every other pixel the background target, and
-the maps are decoded with the paper's relevancy and scored by `sadgs.evaluation.protocols`. What is still
-lost is the text space's own limit, whatever the field: on the demo scene it showed that "red mug" vs "blue mug" fails for
-any field, and it picked the `demo` preset's background target (`SemanticConfig.background_phrases`).
+the maps are decoded with the paper's relevancy and scored by `sadgs.evaluation.protocols`. What such a
+perfect field still loses is the text space's own limit: on the demo scene this showed that "red mug" vs
+"blue mug" fails for any field, and it picked the `demo` preset's background target
+(`SemanticConfig.background_phrases`).
 
     PYTHONPATH=src python benchmarks/anchor_oracle.py RUN [--frames train] [--temperatures 1.0]
         [--backgrounds canonical-mean background "the floor"]
