@@ -24,22 +24,19 @@ import numpy as np
 CANONICAL_MEAN = "canonical-mean"
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / max(float(np.linalg.norm(x)), 1e-12)
-
-
 def main() -> None:
     from sadgs.config import QueryConfig, TextEncoderConfig
     from sadgs.errors import input_error
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
     from sadgs.evaluation.run_eval import frames_to_cameras
     from sadgs.io import read_json
-    from sadgs.priors.anchors import load_anchors
+    from sadgs.priors.anchors import load_anchors, unit_vector
     from sadgs.priors.text_encoders import get_text_encoder
     from sadgs.query.field import text_cache_dir
     from sadgs.query.relevancy import relevancy
     from sadgs.runs import RunFolder
     from sadgs.scene import load_scene
+    from sadgs.semantic.stage import background_target
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path)
@@ -62,7 +59,7 @@ def main() -> None:
     for obj in read_json(tracks_path)["objects"]:
         rows = [track_row[t] for t in obj["tracks"] if t in track_row]
         if rows:
-            anchor_of[obj["query"]] = _unit(anchors.vectors[rows].sum(axis=0))
+            anchor_of[obj["query"]] = unit_vector(anchors.vectors[rows].sum(axis=0))
 
     protocol = get_protocol(args.protocol)
     label_dir = next((data / "label").iterdir())
@@ -84,8 +81,8 @@ def main() -> None:
                 index[label.mask] = 1 + painted.index(category)
         index_maps[frame.name] = index
     for background in args.backgrounds:
-        target = _unit(canonical.mean(axis=0)) if background == CANONICAL_MEAN else encoder.encode([background])[0]
-        table = np.stack([target] + [anchor_of[c] for c in painted]).astype(np.float32)
+        target = background_target(encoder, canonical_phrases if background == CANONICAL_MEAN else [background])
+        table = np.stack([target] + [anchor_of[c] for c in painted])
         for temperature in args.temperatures:
             decoded = {c: relevancy(table, q, canonical, temperature) for c, q in zip(categories, queries)}
             maps = {f.name: {c: decoded[c][index_maps[f.name]] for c in categories} for f in frames}

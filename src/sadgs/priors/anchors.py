@@ -49,7 +49,8 @@ class Anchors:
         return self.ids.index(track_id)
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
+def unit_vector(x: np.ndarray) -> np.ndarray:
+    """x / ‖x‖ as float32 (a zero vector stays zero): anchors, targets and directions in text space."""
     return (x / max(float(np.linalg.norm(x)), 1e-12)).astype(np.float32)
 
 
@@ -73,7 +74,7 @@ def build_anchors(descriptions: dict[int, list[dict[str, str]]], encoder, cfg: A
     vectors = []
     for track_id, texts in texts_by_id.items():
         z = np.stack([table[t] for t in texts])
-        cos = z @ _unit(z.mean(axis=0))
+        cos = z @ unit_vector(z.mean(axis=0))
         keep = cos > cfg.tau
         if not keep.any():
             warnings.warn(
@@ -83,7 +84,7 @@ def build_anchors(descriptions: dict[int, list[dict[str, str]]], encoder, cfg: A
             )
             anchors.fallback.append(track_id)
             keep[:] = True
-        anchor = _unit(z[keep].sum(axis=0))
+        anchor = unit_vector(z[keep].sum(axis=0))
         kept_texts = [t for t, k in zip(texts, keep) if k]
         closest = int(np.argmax(z[keep] @ anchor))
         anchors.ids.append(track_id)

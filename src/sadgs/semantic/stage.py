@@ -29,6 +29,7 @@ import torch
 from sadgs.config import PipelineConfig, SemanticConfig, from_dict, to_dict
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import atomic_path, write_json, write_text
+from sadgs.priors.anchors import unit_vector
 from sadgs.runs import RunFolder
 from sadgs.scene.types import Camera
 from sadgs.semantic.gsfl import AnchorEMA, GSFLSchedule, depth_gradient_magnitude, gsfl_step
@@ -57,6 +58,12 @@ class TrainingView:
     """(P,) the tracker's label at those pixels, as anchor indices."""
     true_ids: np.ndarray | None
     """(P,) ground-truth instance ids at those pixels, when the scene has ground truth."""
+
+
+def background_target(encoder, phrases: list[str]) -> np.ndarray:
+    """(D,) normalised mean embedding of `phrases`: what the background term pulls the tracker's background to
+    (see SemanticConfig.background_phrases)."""
+    return unit_vector(encoder.encode(list(phrases)).mean(axis=0))
 
 
 def pick_device(backend: str) -> torch.device:
@@ -142,8 +149,7 @@ class SemanticTrainer:
         table = np.zeros((len(self.views), len(self.track_ids), self.anchor_dim), np.float32)
         for v, view in enumerate(self.views):
             for k, ts in enumerate(texts[view.position]):
-                mean = np.mean([vectors[t] for t in ts], axis=0)
-                table[v, k] = mean / max(float(np.linalg.norm(mean)), 1e-12)
+                table[v, k] = unit_vector(np.mean([vectors[t] for t in ts], axis=0))
         return torch.from_numpy(table).to(self.device)
 
     def _encoder(self):
@@ -157,14 +163,11 @@ class SemanticTrainer:
         return encoder
 
     def _background_target(self) -> torch.Tensor:
-        """(D,) normalised mean of the background phrases' embeddings (see SemanticConfig.background_phrases)."""
         phrases = [p for p in self.scfg.background_phrases if p.strip()]
         if not phrases:
             raise SadgsError("semantic.background_phrases is empty while semantic.background_weight > 0 "
                              "(give a phrase, e.g. --semantic.background-phrases background, or set the weight to 0)")
-        vectors = self._encoder().encode(phrases)
-        mean = vectors.mean(axis=0)
-        return torch.from_numpy(mean / max(float(np.linalg.norm(mean)), 1e-12)).to(self.device)
+        return torch.from_numpy(background_target(self._encoder(), phrases)).to(self.device)
 
     # ---- one view -----------------------------------------------------------------------------------
     def render(self, view: TrainingView, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
