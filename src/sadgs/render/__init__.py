@@ -14,7 +14,7 @@ import torch
 
 from ..errors import SadgsError
 from . import gsplat_backend, torch_backend
-from .projection import project
+from .projection import LOWPASS_EPS2D, project
 from .sh import sh_to_color
 
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
@@ -100,10 +100,6 @@ def camera_centres(viewmats: torch.Tensor) -> torch.Tensor:
     """(C, 3) world positions of the cameras: −Rᵀt."""
     rot = viewmats[:, :3, :3]
     return -torch.einsum("cji,cj->ci", rot, viewmats[:, :3, 3])
-
-
-LOWPASS_EPS2D = 0.3
-"""3DGS's screen-space low-pass: eps2d px² added to every projected covariance (gsplat's default)."""
 
 
 def rasterize(

@@ -49,6 +49,10 @@ def covariances(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     return m @ m.transpose(-1, -2)
 
 
+LOWPASS_EPS2D = 0.3
+"""3DGS's screen-space low-pass: eps2d px² added to every projected covariance (gsplat's default)."""
+
+
 def project(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -60,7 +64,7 @@ def project(
     height: int,
     near_plane: float = 0.01,
     far_plane: float = 1e10,
-    eps2d: float = 0.3,
+    eps2d: float = LOWPASS_EPS2D,
 ) -> Projection:
     """Project N Gaussians into C cameras (differentiable w.r.t. means, quats, scales)."""
     rot = viewmats[:, :3, :3]
