@@ -21,7 +21,7 @@ from typing import Any, Optional
 
 import torch
 
-from .projection import Projection
+from .projection import LOWPASS_EPS2D, Projection
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
 PORTABLE_CFLAGS = ["-O3", "-fopenmp", "-fno-trapping-math"]
@@ -120,7 +120,7 @@ class _Project(torch.autograd.Function):
 
 def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
             viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, near_plane: float = 0.01,
-            far_plane: float = 1e10, eps2d: float = 0.3) -> Projection:
+            far_plane: float = 1e10, eps2d: float = LOWPASS_EPS2D) -> Projection:
     """`projection.project` in the native extension with a hand-written backward (to means, quats, scales;
     not to the cameras, so it is only used when `viewmats` and `Ks` need no gradient)."""
     means2d, conics, depths, radii = _Project.apply(
@@ -135,8 +135,10 @@ class _Composite(torch.autograd.Function):
         ext = _extension()
         means2d, conics, opacities, values = (t.detach().contiguous() for t in (means2d, conics, opacities, values))
         offsets, ids = ext.bin_gaussians(means2d, radii.contiguous(), depths.detach().to(means2d.dtype).contiguous(), width, height)
-        rendered, transmittance, last, _ = ext.composite_forward(means2d, conics, opacities, values, offsets, ids, width, height)
-        ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, transmittance, last)
+        rendered, transmittance, last, _, boxes = ext.composite_forward(
+            means2d, conics, opacities, values, offsets, ids, width, height
+        )
+        ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last)
         ctx.size = (width, height)
         # The depth channel is returned on its own: slicing it off outside would cost two zero-filled
         # image-sized gradients (slice backward) and their sum in every backward.
@@ -144,7 +146,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_leading, grad_last, grad_alpha):  # type: ignore[override]
-        means2d, conics, opacities, values, offsets, ids, transmittance, last = ctx.saved_tensors
+        means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last = ctx.saved_tensors
         shape = transmittance.shape
         if grad_leading is None:
             grad_leading = torch.zeros(shape + (values.shape[-1] - 1,), dtype=values.dtype)
@@ -156,7 +158,7 @@ class _Composite(torch.autograd.Function):
             grad_alpha = grad_alpha[..., 0]
         width, height = ctx.size
         grads = _extension().composite_backward(
-            means2d, conics, opacities, values, offsets, ids, transmittance, last,
+            means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last,
             grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), width, height,
         )
         return (*grads, None, None, None, None)

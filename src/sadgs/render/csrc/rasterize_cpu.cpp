@@ -107,18 +107,17 @@ inline void tile_box(double mx, double my, int32_t rx, int32_t ry, const Grid& g
 // box of the ellipse sigma <= ln(255 o) (slightly enlarged against rounding), four int32 per Gaussian. The
 // blending kernels evaluate the box's part of a tile in SIMD chunks of kChunk columns of a row, where the alpha
 // test itself skips the pixels outside the ellipse, so this is exact. It depends only on the Gaussian: computed
-// once per call instead of once per tile.
+// once per forward (instead of once per tile) and handed to the backward.
 template <typename scalar_t>
-std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, int64_t count,
-                                     const Grid& grid) {
-    std::vector<int32_t> boxes(4 * count);
+void footprint_boxes(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, int64_t count, const Grid& grid,
+                     int32_t* boxes) {
     // NaN goes to 0: such a Gaussian gets an empty box.
     auto clamp = [](double v, int64_t hi) { return int32_t(v >= 0 ? (v <= double(hi) ? v : double(hi)) : 0.0); };
 #pragma omp parallel for schedule(static) num_threads(at::get_num_threads())
     for (int64_t i = 0; i < count; ++i) {
         const double mx = mean[2 * i], my = mean[2 * i + 1], a = conic[3 * i], b = conic[3 * i + 1], c = conic[3 * i + 2];
         const double opacity = opac[i];
-        int32_t* box = boxes.data() + 4 * i;
+        int32_t* box = boxes + 4 * i;
         box[0] = box[1] = box[2] = box[3] = 0;  // empty: alpha < 1/255 everywhere
         const double sigma_cut = opacity > 0 ? std::log(255.0 * opacity) + 1e-2 : -1.0;
         const double det = a * c - b * b;
@@ -134,7 +133,6 @@ std::vector<int32_t> footprint_boxes(const scalar_t* mean, const scalar_t* conic
             box[3] = clamp(std::floor(my + hy - 0.5) + 1.0, grid.height);
         }
     }
-    return boxes;
 }
 
 // The part of a footprint box inside tile [x0, x1) × [y0, y1): rows [y_begin, y_end), tile columns
@@ -231,9 +229,9 @@ template <typename scalar_t>
 void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
                   const int64_t* off, const int32_t* id, int64_t C, int64_t N, int64_t D,
                   const Grid& grid, scalar_t* out_value, scalar_t* out_transmittance, int32_t* out_last,
-                  int64_t* blended) {
+                  int32_t* boxes, int64_t* blended) {
     const int64_t n_tiles = grid.n_tiles();
-    const std::vector<int32_t> boxes = footprint_boxes(mean, conic, opac, C * N, grid);
+    footprint_boxes(mean, conic, opac, C * N, grid, boxes);
     int64_t blended_total = 0;
 #pragma omp parallel num_threads(at::get_num_threads()) reduction(+ : blended_total)
     {
@@ -256,7 +254,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             int64_t n_done = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
                 if (k + kPrefetchAhead < end)
-                    prefetch_gaussian(mean, conic, opac, value, boxes.data(), c * N + id[k + kPrefetchAhead], D);
+                    prefetch_gaussian(mean, conic, opac, value, boxes, c * N + id[k + kPrefetchAhead], D);
                 const int64_t i = c * N + id[k];
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
@@ -264,7 +262,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 const scalar_t* v = value + i * D;
                 const int32_t entry = int32_t(k - begin + 1);
                 int64_t col_begin, col_end, y_begin, y_end;
-                box_in_tile(boxes.data() + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
+                box_in_tile(boxes + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
                 for (int64_t y = y_begin; y < y_end; ++y)
                     for (int64_t col = col_begin; col < col_end; col += kChunk) {
                         const int64_t p0 = (y - y0) * kRowStride + col;
@@ -321,7 +319,8 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
     *blended = blended_total;
 }
 
-// Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar)).
+// Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar), footprint
+// boxes (C,N,4) int32 for the backward).
 std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                              torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
                                              int64_t width, int64_t height) {
@@ -333,15 +332,16 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tenso
     auto out_value = torch::empty({C, height, width, D}, options);
     auto out_transmittance = torch::empty({C, height, width}, options);
     auto out_last = torch::empty({C, height, width}, torch::kInt32);
+    auto boxes = torch::empty({C, N, 4}, torch::kInt32);
     auto blended = torch::zeros({}, torch::kInt64);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_forward", [&] {
         forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
                                values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                C, N, D, grid, out_value.data_ptr<scalar_t>(),
                                out_transmittance.data_ptr<scalar_t>(), out_last.data_ptr<int32_t>(),
-                               blended.data_ptr<int64_t>());
+                               boxes.data_ptr<int32_t>(), blended.data_ptr<int64_t>());
     });
-    return {out_value, out_transmittance, out_last, blended};
+    return {out_value, out_transmittance, out_last, blended, boxes};
 }
 
 // Gradient sums of one thread: straight into the outputs (thread 0, or the only thread), into a private
@@ -365,13 +365,12 @@ constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
-                   const int64_t* off, const int32_t* id, const scalar_t* transmittance,
+                   const int64_t* off, const int32_t* id, const int32_t* boxes, const scalar_t* transmittance,
                    const int32_t* last_in, const scalar_t* grad_leading, const scalar_t* grad_last,
                    const scalar_t* grad_alpha, int64_t C, int64_t N,
                    int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
                    scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles();
-    const std::vector<int32_t> boxes = footprint_boxes(mean, conic, opac, C * N, grid);
     const int threads = std::max(1, at::get_num_threads());
     const int64_t per_copy = C * N * (6 + D);
     const bool private_copies =
@@ -397,7 +396,6 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
         alignas(64) int32_t geometric[kChunk];
         alignas(64) scalar_t lane_gmx[kChunk], lane_gmy[kChunk], lane_ga[kChunk], lane_gb[kChunk], lane_gc[kChunk],
             lane_go[kChunk];
-        std::vector<scalar_t> gv(Dp);
 #pragma omp for schedule(dynamic, 1)
         for (int64_t job = 0; job < C * n_tiles; ++job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
@@ -425,13 +423,13 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             for (int64_t kk = int64_t(max_last) - 1; kk >= 0; --kk) {
                 if (kk >= kPrefetchAhead) {
                     const int64_t ahead = c * N + id[begin + kk - kPrefetchAhead];
-                    prefetch_gaussian(mean, conic, opac, value, boxes.data(), ahead, D);
+                    prefetch_gaussian(mean, conic, opac, value, boxes, ahead, D);
                     prefetch_for_write(sink.mean, sink.conic, sink.opac, sink.value, ahead, D);
                 }
                 const int64_t g = id[begin + kk];
                 const int64_t i = c * N + g;
                 int64_t col_begin, col_end, y_begin, y_end;
-                box_in_tile(boxes.data() + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
+                box_in_tile(boxes + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
                 if (y_begin >= y_end || col_begin >= col_end) continue;
                 const scalar_t mx = mean[2 * i], my = mean[2 * i + 1];
                 const scalar_t ca = conic[3 * i], cb = conic[3 * i + 1], cc = conic[3 * i + 2];
@@ -511,19 +509,18 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     gmx += lane_gmx[j], gmy += lane_gmy[j], ga += lane_ga[j];
                     gb += lane_gb[j], gc += lane_gc[j], go += lane_go[j];
                 }
-                for (int64_t d = 0; d < D; ++d) {
-                    scalar_t sum = 0;
-#pragma omp simd reduction(+ : sum)
-                    for (int32_t j = 0; j < kChunk; ++j) sum += lane_gv[d * kChunk + j];
-                    gv[d] = sum;
-                }
                 sink.add(sink.mean + 2 * i, gmx);
                 sink.add(sink.mean + 2 * i + 1, gmy);
                 sink.add(sink.conic + 3 * i, ga);
                 sink.add(sink.conic + 3 * i + 1, gb);
                 sink.add(sink.conic + 3 * i + 2, gc);
                 sink.add(sink.opac + i, go);
-                for (int64_t d = 0; d < D; ++d) sink.add(sink.value + i * D + d, gv[d]);
+                for (int64_t d = 0; d < D; ++d) {
+                    scalar_t sum = 0;
+#pragma omp simd reduction(+ : sum)
+                    for (int32_t j = 0; j < kChunk; ++j) sum += lane_gv[d * kChunk + j];
+                    sink.add(sink.value + i * D + d, sum);
+                }
             }
         }
     }
@@ -543,7 +540,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
 // Returns gradients w.r.t. (means2d, conics, opacities, values).
 std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                               torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
-                                              torch::Tensor transmittance, torch::Tensor last,
+                                              torch::Tensor boxes, torch::Tensor transmittance, torch::Tensor last,
                                               torch::Tensor grad_leading, torch::Tensor grad_last,
                                               torch::Tensor grad_alpha, int64_t width,
                                               int64_t height) {
@@ -554,12 +551,14 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
     TORCH_CHECK(D >= 1 && grad_leading.numel() == C * height * width * (D - 1) && grad_last.numel() == C * height * width,
                 "composite_backward: gradients must be (C, H, W, D - 1) and (C, H, W, 1)");
     grad_alpha = grad_alpha.contiguous(), transmittance = transmittance.contiguous(), last = last.contiguous();
+    boxes = boxes.contiguous();
+    TORCH_CHECK(boxes.numel() == C * N * 4, "composite_backward: boxes must be composite_forward's (C, N, 4)");
     auto g_mean = torch::zeros_like(means2d), g_conic = torch::zeros_like(conics);
     auto g_opac = torch::zeros_like(opacities), g_value = torch::zeros_like(values);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_backward", [&] {
         backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
                                 values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
-                                transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
+                                boxes.data_ptr<int32_t>(), transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
                                 grad_leading.data_ptr<scalar_t>(), grad_last.data_ptr<scalar_t>(),
                                 grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
                                 g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
