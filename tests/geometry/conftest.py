@@ -10,20 +10,10 @@ import numpy as np
 import pytest
 import torch
 
+from sadgs.scene.synthetic.views import look_at
+
 WIDTH, HEIGHT = 32, 24
 N_CAMERAS = 10
-
-
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    R = np.stack([right, down, forward])
-    w2c = np.eye(4)
-    w2c[:3, :3] = R
-    w2c[:3, 3] = -R @ center
-    return w2c
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
@@ -41,7 +31,7 @@ def write_tiny_scene(root: Path, seed: int = 0) -> Path:
     means = rng.uniform(-0.8, 0.8, size=(n, 3))
     colors = rng.uniform(0.1, 0.9, size=(n, 3))
     K = np.array([[28.0, 0, WIDTH / 2], [0, 28.0, HEIGHT / 2], [0, 0, 1]])
-    w2cs = [_look_at(np.array([3.5 * math.cos(a), 3.5 * math.sin(a), 0.8 + 0.3 * math.sin(3 * a)]), np.zeros(3))
+    w2cs = [look_at(np.array([3.5 * math.cos(a), 3.5 * math.sin(a), 0.8 + 0.3 * math.sin(3 * a)]), np.zeros(3))
             for a in np.linspace(0, 2 * math.pi, N_CAMERAS, endpoint=False)]
     out = rasterize(
         torch.tensor(means, dtype=torch.float32),

@@ -18,6 +18,7 @@ from sadgs.geometry.images import ImageCache
 from sadgs.geometry.init import initial_gaussians, knn_log_scales, random_points_in_view
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.geometry.trainer import active_sh_degree, means_lr
+from sadgs.scene.synthetic.views import look_at as world_to_camera_looking_at
 from sadgs.scene.types import Camera, Scene
 
 
@@ -62,14 +63,7 @@ def test_knn_log_scale_is_log_rms_distance_to_three_neighbours():
 
 
 def _camera(name: str, center: np.ndarray, look_at: np.ndarray, size=(32, 24)) -> Camera:
-    forward = (look_at - center) / np.linalg.norm(look_at - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    R = np.stack([right, down, forward])
-    w2c = np.eye(4)
-    w2c[:3, :3] = R
-    w2c[:3, 3] = -R @ center
+    w2c = world_to_camera_looking_at(center, look_at)
     K = np.array([[30.0, 0, size[0] / 2], [0, 30.0, size[1] / 2], [0, 0, 1]])
     return Camera(name=name, K=K, world_to_camera=w2c, width=size[0], height=size[1], image_path=Path(name))
 
