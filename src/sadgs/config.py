@@ -8,10 +8,25 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Optional, Tuple
 
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
 PresetName = Literal["paper", "demo"]
+
+
+@dataclass
+class RuntimeConfig:
+    """Where every stage runs: one device, one rasterizer backend, one thread count (see `sadgs.runtime`)."""
+
+    device: str = "auto"
+    """`auto` (the first CUDA GPU when torch sees one, else the CPU), `cpu`, `cuda` or `cuda:N`."""
+    backend: Backend = "auto"
+    """Rasterizer: `auto` (gsplat on CUDA, the native cpu kernel on the CPU), `torch`, `cpu` or `gsplat`."""
+    threads: int = 0
+    """CPU threads for torch and the native kernel; 0 = torch's default (all cores)."""
+    deterministic: bool = False
+    """Sum the native CPU kernel's gradients in a fixed order, so two runs give identical numbers."""
 
 
 @dataclass
@@ -79,8 +94,10 @@ class GeometryConfig:
     eval_every: int = 0
     """Evaluate on the test views every N iterations (0 = only at the end)."""
     checkpoint_every: int = 5000
-    backend: Backend = "auto"
     seed: int = 0
+    from_ply: Optional[Path] = None
+    """Import this trained 3DGS PLY (graphdeco, gsplat or splatfacto export) as the geometry instead of
+    training one; it must lie in the capture's frame."""
 
 
 @dataclass
@@ -88,7 +105,6 @@ class TextEncoderConfig:
     """Text encoder: `minilm` (offline default), `openclip:<arch>/<pretrained or path>`, `hf-clip:<path>`."""
 
     name: str = "minilm"
-    device: str = "cpu"
     batch_size: int = 64
 
 
@@ -165,26 +181,28 @@ class SemanticConfig:
     at a fixed cost, instead of running φ on the whole background."""
     gsfl: GSFLConfig = field(default_factory=GSFLConfig)
     checkpoint_every: int = 5000
-    backend: Backend = "auto"
     seed: int = 0
 
 
 @dataclass
-class QueryConfig:
-    """Relevancy decoding (paper §Querying; LangSplat's canonical phrases)."""
+class DecodingConfig:
+    """How a rendered feature becomes a relevancy (paper §Querying; LangSplat's canonical phrases)."""
 
     temperature: float = 0.1
     """T in softmax(φ·e/T); 0.1 equals LangSplat's scale of 10 for unit vectors."""
-    foreground_threshold: float = 0.5
-    """f_fg: a pixel or Gaussian belongs to the query when its relevancy exceeds this."""
     canonical_phrases: Tuple[str, ...] = ("object", "things", "stuff", "texture")
+    """The phrases a query is compared against: r = min over them of the pairwise softmax."""
+
+
+@dataclass
+class QueryConfig:
+    """What a query selects from the relevancy: its 2D masks and its 3D Gaussians."""
+
+    relevancy_threshold: float = 0.5
+    """A pixel (mask) or Gaussian (export, 3D position) belongs to the query when its relevancy exceeds this."""
     min_opacity: float = 0.05
     """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
     any render, so their features get almost no gradient and carry no evidence."""
-    device: str = "auto"
-    """Where rendering and decoding run: `auto` = CUDA when available, else CPU."""
-    backend: Backend = "auto"
-    """Rasterizer backend for rendering the feature maps."""
 
 
 @dataclass
@@ -194,7 +212,7 @@ class SweepConfig:
     temperatures: Tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
     """Decoding temperatures T, log-spaced around the default 0.1: the relevancy saturates below 0.05 and
     flattens towards 0.5 above 0.5."""
-    foreground_thresholds: Tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+    mask_thresholds: Tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
     """f_fg values that replace the protocol's fixed mask threshold (0.4 for LERF-OVS) on the
     min-max-normalised, clip(2x − 1) map: the whole open interval in steps of 0.1."""
 
@@ -203,21 +221,19 @@ class SweepConfig:
 class PriorsConfig:
     """2D priors from photos: masks, tracking, descriptions."""
 
-    masks: str = "sam2"
+    masks: str = "auto"
     """`sam2:<checkpoint>[,<config>]`, `sam:<checkpoint>`, `import-deva:<dir>` or `import-gg:<dir>`; a bare
-    `import-gg` / `import-deva` reads the scene's `object_mask/` / `Annotations/`."""
-    describer: str = "file"
+    `import-gg` / `import-deva` reads the scene's `object_mask/` / `Annotations/`; `auto` takes the scene's
+    own tracks when it has one of those folders, else asks for a spec."""
+    describer: str = "auto"
     """`qwen3-vl:<path>`, `openai:<base_url>` or `file:<json>`; a bare `file` reads the scene's
-    `descriptions.json`."""
+    `descriptions.json`; `auto` takes that file when the scene has one, else asks for a spec."""
     sam2_image_size: Optional[int] = None
     """Run SAM2 at this input size instead of its config's 1024 (a multiple of 64): faster and coarser,
     for small GPUs or CPUs. None keeps the released model's resolution."""
     video_checkpoint: Optional[str] = None
     """`<sam2 checkpoint>[,<config>]` of the video predictor when `masks` is `sam:`. Without it, SAM detects
     on every frame and ids are carried from frame to frame by IoU alone (no propagation)."""
-    device: str = "auto"
-    """Device for SAM/SAM2/Qwen3-VL: `auto` (CUDA when available), `cpu`, `cuda`, `cuda:1`, ..."""
-
     # ---- automatic mask generation (SAM / SAM2) ----
     points_per_side: int = 32
     """Prompt grid per side. 32 (1024 points) finds objects down to ~3% of the image side; crops add smaller."""
@@ -296,11 +312,15 @@ class PriorsConfig:
 class PipelineConfig:
     """Every stage's config: what a run folder records as `config.json`."""
 
+    preset: PresetName = "paper"
+    """The preset these values started from."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
 
@@ -312,7 +332,7 @@ def paper_preset() -> PipelineConfig:
 
 def demo_preset() -> PipelineConfig:
     """Small and fast, for the embedded 160×120 demo scene on a laptop CPU."""
-    cfg = PipelineConfig()
+    cfg = PipelineConfig(preset="demo", runtime=RuntimeConfig(deterministic=True))
     # Geometry, tuned on `sadgs synth` (160x120, 60 views): 800 iterations with densification from 100 to 500
     # and at most 10k Gaussians reach ~29 dB test PSNR in ~60 s of single-core CPU time (cpu backend); the
     # old 1500 iterations / uncapped growth (29k Gaussians) gave 32 dB for 2.5x the time. No opacity reset:
@@ -350,7 +370,8 @@ def demo_preset() -> PipelineConfig:
     # 0.5, 76.4% at 1 and 76.6% at 2, so T = 1, where the curve has levelled off.
     # At T = 1 relevancies span ~0.45-0.65, so the 3D selection threshold moves with it. Mean IoU of the raw
     # mask `relevancy > f_fg` over the same training views peaks at 0.72 for f_fg = 0.55 and is 0.71 at 0.6.
-    cfg.query = dataclasses.replace(cfg.query, temperature=1.0, foreground_threshold=0.6)
+    cfg.decoding = dataclasses.replace(cfg.decoding, temperature=1.0)
+    cfg.query = dataclasses.replace(cfg.query, relevancy_threshold=0.6)
     return cfg
 
 
@@ -366,13 +387,34 @@ def preset(name: str) -> PipelineConfig:
     return PRESETS[name]()
 
 
-SECTION_NAMES = tuple(f.name for f in dataclasses.fields(PipelineConfig))
+SECTION_NAMES = tuple(f.name for f in dataclasses.fields(PipelineConfig) if f.name != "preset")
 """Fields of a command named like one of these take the preset's section (see `cli.py`)."""
 
 
 def with_sections(base: PipelineConfig, command: object) -> PipelineConfig:
     """`base` with every config section that `command` carries (a field named like a section) put in."""
     return dataclasses.replace(base, **{name: getattr(command, name) for name in SECTION_NAMES if hasattr(command, name)})
+
+
+def differences(old: object, new: object, prefix: str = "") -> list[str]:
+    """`section.field old → new` for every leaf that differs between two configs (or config sections)."""
+    changes: list[str] = []
+
+    def walk(a: dict, b: dict, path: str) -> None:
+        for key in a.keys() | b.keys():
+            x, y = a.get(key), b.get(key)
+            name = f"{path}.{key}" if path else key
+            if isinstance(x, dict) and isinstance(y, dict):
+                walk(x, y, name)
+            elif x != y:
+                changes.append(f"{name} {_show(x)} → {_show(y)}")
+
+    walk(to_dict(old), to_dict(new), prefix)
+    return sorted(changes)
+
+
+def _show(value: object) -> str:
+    return "none" if value is None else str(list(value) if isinstance(value, tuple) else value)
 
 
 def to_dict(cfg: object) -> dict:
@@ -393,6 +435,8 @@ def from_dict(cls: type, data: dict):
         tp = types[name]
         if dataclasses.is_dataclass(tp) and isinstance(value, dict):
             kwargs[name] = from_dict(tp, value)
+        elif tp in (Path, Optional[Path]) and isinstance(value, str):
+            kwargs[name] = Path(value)
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
         else:

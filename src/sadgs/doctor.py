@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib.util
 import platform
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from sadgs.config import RuntimeConfig
 
 
 def _has(module: str) -> bool:
@@ -38,9 +40,16 @@ def environment_report() -> list[tuple[str, bool, str]]:
 
 @dataclass
 class DoctorCommand:
-    """Check the environment: torch, CUDA, the C++ compiler for the cpu backend, optional extras."""
+    """Check the environment (torch, CUDA, the C++ compiler for the cpu backend, optional extras) and show what
+    the runtime flags resolve to on this machine."""
+
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def run(self) -> int:
+        from sadgs.runtime import resolve_runtime
+
         for name, ok, detail in environment_report():
             print(f"{'ok ' if ok else '-- '} {name:<28} {detail}")
+        flags = f"--runtime.device {self.runtime.device} --runtime.backend {self.runtime.backend}"
+        print(f"runtime: {flags} resolves to {resolve_runtime(self.runtime).describe()}")
         return 0

@@ -3,9 +3,11 @@
 Layout (each stage owns one sub-folder):
 
     RUN/
-      config.json      resolved PipelineConfig of the latest invocation
-      manifest.json    {"data": ..., "stages": {name: {"status", "started", "finished", "seconds", "outputs"}}}
-      geometry/ priors/ semantic/ query/ eval/   per-stage outputs
+      config.json      {"sadgs_version", "run_format", "preset", <every PipelineConfig section>}: the config
+                       every later command starts from (command-line flags override it and are recorded)
+      manifest.json    {"data": ..., "stages": {name: {"status", "started", "finished", "seconds", "outputs"}},
+                        "overrides": [{"command", "time", "changes"}]}
+      geometry/ priors/ semantic/ query/<slug>/ eval/ cache/text/   per-stage outputs
       report.md, report.json
 
 A stage is `complete` only after all of its outputs were written (each atomically) and the manifest says
@@ -14,17 +16,34 @@ so; an interrupted stage stays `running` or `interrupted`, so `sadgs run` knows 
 
 from __future__ import annotations
 
+import hashlib
+import re
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+from sadgs import __version__
 from sadgs.config import PipelineConfig, from_dict, to_dict
-from sadgs.errors import SadgsError
+from sadgs.errors import SadgsError, input_error
 from sadgs.io import read_json, write_json
 
 STATUSES = ("running", "interrupted", "failed", "complete")
+RUN_FORMAT = 2
+"""The layout version of a run folder; a run of another format is refused instead of half-understood.
+Format 2 added the runtime and decoding sections and the recorded preset."""
+
+
+def query_slug(text: str) -> str:
+    """A folder name for a query: lowercase words joined by '_', or a hash when nothing is left."""
+    slug = re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60]
+    return slug or "q_" + hashlib.sha1(text.encode("utf-8")).hexdigest()[:8]
+
+
+def text_cache_dir(run_root: Path) -> Path:
+    """Where a run keeps its text embeddings (per encoder and text)."""
+    return Path(run_root) / "cache" / "text"
 
 
 @dataclass
@@ -39,6 +58,10 @@ class RunFolder:
         path = self.root / stage
         path.mkdir(parents=True, exist_ok=True)
         return path
+
+    def query_dir(self, text: str) -> Path:
+        """Where one query's maps and `query.json` go."""
+        return self.root / "query" / query_slug(text)
 
     @property
     def manifest_path(self) -> Path:
@@ -61,6 +84,13 @@ class RunFolder:
         manifest = self.manifest()
         manifest["data"] = str(Path(data).resolve())
         self._write_manifest(manifest)
+
+    def check_scene(self, data: Path | str) -> None:
+        """A run folder belongs to one scene: refuse to mix another scene's stages into it."""
+        recorded = self.manifest().get("data")
+        if recorded and Path(recorded) != Path(data).resolve():
+            raise input_error(self.root, f"this run was made from {recorded}, not {Path(data).resolve()}",
+                              "pass the same scene, or another --out for a new run")
 
     def data_path(self) -> Path:
         """The scene folder this run was made from (set by the first stage)."""
@@ -119,12 +149,35 @@ class RunFolder:
     # ---- config ------------------------------------------------------------------------------------
     def save_config(self, cfg: PipelineConfig) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        write_json(self.config_path, to_dict(cfg))
+        write_json(self.config_path, {"sadgs_version": __version__, "run_format": RUN_FORMAT, **to_dict(cfg)})
+
+    def has_config(self) -> bool:
+        return self.config_path.is_file()
 
     def load_config(self) -> PipelineConfig:
+        """The run's recorded config; a folder of another run format is a one-line error."""
         if not self.config_path.exists():
-            raise SadgsError(f"{self.config_path}: not a run folder (no config.json; create one with `sadgs geometry`)")
-        return from_dict(PipelineConfig, read_json(self.config_path))
+            raise input_error(self.config_path, "not a run folder (no config.json)",
+                              "pass a folder made by `sadgs run`, `sadgs geometry` or `sadgs demo`")
+        recorded = read_json(self.config_path)
+        if not isinstance(recorded, dict):
+            raise input_error(self.config_path, "not a sadgs run config (expected a JSON object)")
+        made_by = recorded.get("sadgs_version", "a sadgs before 0.1")
+        if recorded.get("run_format") != RUN_FORMAT:
+            raise input_error(self.config_path, f"made by {made_by} (run format {recorded.get('run_format', 1)}), "
+                              f"which this sadgs {__version__} (format {RUN_FORMAT}) does not read",
+                              "rerun the capture into a new --out, or use the sadgs that made it")
+        try:
+            return from_dict(PipelineConfig, recorded)
+        except (TypeError, ValueError) as exc:
+            raise input_error(self.config_path, f"not a sadgs run config ({exc})") from None
+
+    def record_overrides(self, command: str, changes: list[str]) -> None:
+        """Note in the manifest which recorded settings a command's flags changed."""
+        manifest = self.manifest()
+        manifest.setdefault("overrides", []).append(
+            {"command": command, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "changes": changes})
+        self._write_manifest(manifest)
 
 
 @dataclass

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
+from sadgs.evaluation.run_eval import ProtocolName
+
 
 @dataclass
 class EvalMapsCommand:
@@ -16,8 +18,8 @@ class EvalMapsCommand:
     (LABELS = 3D-OVS scene or its segmentations/ folder; masks are resized to the maps' size). For 3d-ovs the
     maps are per-class scores that are argmax-ed over the sorted classes."""
 
-    protocol: str
-    """Published protocol: lerf-ovs, lerf-ovs-v2, mip360-gags, 3d-ovs or 3d-ovs-v2."""
+    protocol: ProtocolName
+    """The published protocol to score with (see the README's "Evaluation protocols")."""
     maps: Path
     """Folder of <frame stem>/<category>.npy relevancy maps (frame stem = frame_00006 or the 3D-OVS folder, 03)."""
     labels: Path

@@ -20,17 +20,21 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, Sequence
 import numpy as np
 import tyro
 
-from sadgs.config import PresetName, QueryConfig, SweepConfig, TextEncoderConfig
+from sadgs.config import DecodingConfig, PipelineConfig, RuntimeConfig, SweepConfig
 
 if TYPE_CHECKING:
     import torch
 
+    from sadgs.runtime import Runtime
+
     from sadgs.evaluation.labels import FrameLabels
     from sadgs.evaluation.protocols import Protocol, ProtocolResult
     from sadgs.query.field import SemanticField
-    from sadgs.scene.types import Camera
+    from sadgs.scene.types import Camera, Scene
 
 FrameSelection = Literal["all", "train", "test"]
+ProtocolName = Literal["lerf-ovs", "lerf-ovs-v2", "mip360-gags", "3d-ovs", "3d-ovs-v2"]
+"""The keys of `evaluation.protocols.PROTOCOLS`, spelled out so that `--protocol` lists its choices."""
 
 
 def eval_stage_name(protocol: str) -> str:
@@ -70,6 +74,16 @@ def frames_to_cameras(
     return pairs
 
 
+def check_labels(protocol_name: str, labels: Path, scene: "Scene", which: FrameSelection) -> None:
+    """Read and pair the labels with the scene's cameras, so a bad label folder fails before any training."""
+    from sadgs.evaluation.protocols import get_protocol, read_protocol_labels
+
+    protocol = get_protocol(protocol_name)
+    size = (scene.cameras[0].height, scene.cameras[0].width)
+    frames = read_protocol_labels(protocol, labels, size if protocol.labels != "lerf" else None)
+    frames_to_cameras(frames, scene.cameras, which, labels)
+
+
 @dataclass
 class RenderedLabels:
     """The selected label frames with their rendered feature maps, decodable at any temperature."""
@@ -102,7 +116,7 @@ def render_label_frames(
     categories: list[str] = []
     for frame, _ in pairs:
         categories += [c for c in frame.categories if c not in categories]
-    embeddings = field_.encoder.encode(categories + list(field_.cfg.canonical_phrases))
+    embeddings = field_.encoder.encode(categories + list(field_.cfg.decoding.canonical_phrases))
     features = []
     for frame, camera in tqdm(pairs, desc="eval: render features", unit="frame", disable=not progress):
         features.append(field_.render_features(camera_at_size(camera, frame.height, frame.width)))
@@ -115,16 +129,16 @@ def render_label_frames(
 def sweep_grid(
     field_: "SemanticField", rendered: RenderedLabels, protocol: "Protocol", sweep: SweepConfig, progress: bool = True
 ) -> dict[str, Any]:
-    """mIoU over (T, f_fg) with f_fg in place of the protocol's mask threshold; localization per T."""
+    """mIoU over (T, mask threshold) with the threshold in place of the protocol's; localization per T."""
     from tqdm import tqdm
 
     from sadgs.evaluation.protocols import score_frames
 
-    miou = np.zeros((len(sweep.temperatures), len(sweep.foreground_thresholds)))
+    miou = np.zeros((len(sweep.temperatures), len(sweep.mask_thresholds)))
     localization: list[Optional[float]] = []
     for i, temperature in enumerate(tqdm(sweep.temperatures, desc="eval: sweep T", disable=not progress)):
         maps_for = rendered.maps_for(rendered.decode(field_, temperature))
-        for j, threshold in enumerate(sweep.foreground_thresholds):
+        for j, threshold in enumerate(sweep.mask_thresholds):
             variant = dataclasses.replace(protocol, threshold=float(threshold), localization=protocol.localization and j == 0)
             result = score_frames(variant, rendered.frames, maps_for, progress=False)
             miou[i, j] = result.miou
@@ -134,18 +148,18 @@ def sweep_grid(
     return {
         "protocol": protocol.name,
         "temperatures": list(sweep.temperatures),
-        "foreground_thresholds": list(sweep.foreground_thresholds),
+        "mask_thresholds": list(sweep.mask_thresholds),
         "miou": miou.tolist(),
-        "miou_axes": "miou[i][j] at temperatures[i], foreground_thresholds[j]",
+        "miou_axes": "miou[i][j] at temperatures[i], mask_thresholds[j]",
         "localization_accuracy": localization,
-        "best": {"temperature": sweep.temperatures[best[0]], "foreground_threshold": sweep.foreground_thresholds[best[1]],
+        "best": {"temperature": sweep.temperatures[best[0]], "mask_threshold": sweep.mask_thresholds[best[1]],
                  "miou": float(miou[best])},
         "protocol_threshold": protocol.threshold,
     }
 
 
 def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
-    """The paper's decoding-robustness contour: mIoU (%) over log T and f_fg."""
+    """The paper's decoding-robustness contour: mIoU (%) over log T and the mask threshold."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,7 +168,7 @@ def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
     from sadgs.io import atomic_path
 
     temps = np.asarray(grid["temperatures"], float)
-    thresholds = np.asarray(grid["foreground_thresholds"], float)
+    thresholds = np.asarray(grid["mask_thresholds"], float)
     miou = 100.0 * np.asarray(grid["miou"], float)
     fig, ax = plt.subplots(figsize=(5.2, 4.0), dpi=120)
     if len(temps) > 1 and len(thresholds) > 1:
@@ -166,11 +180,11 @@ def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
     fig.colorbar(filled, ax=ax, label="mIoU (%)")
     ax.set_xscale("log")
     ax.set_xlabel("decoding temperature T")
-    ax.set_ylabel("foreground threshold $f_{fg}$")
+    ax.set_ylabel("mask threshold (protocol: 0.4)")
     best = grid["best"]
-    ax.plot([best["temperature"]], [best["foreground_threshold"]], "r*", markersize=10, label=f"best {100 * best['miou']:.1f}")
+    ax.plot([best["temperature"]], [best["mask_threshold"]], "r*", markersize=10, label=f"best {100 * best['miou']:.1f}")
     ax.legend(loc="lower right", fontsize=7)
-    ax.set_title(f"{grid['protocol']}: mIoU over T and $f_{{fg}}$")
+    ax.set_title(f"{grid['protocol']}: mIoU over T and the mask threshold")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
@@ -191,27 +205,35 @@ def evaluate_run(
     protocol_name: str,
     labels: Path,
     frames: FrameSelection = "all",
-    query: QueryConfig | None = None,
-    text_encoder: TextEncoderConfig | None = None,
+    cfg: PipelineConfig | None = None,
+    runtime: Runtime | None = None,
     sweep: SweepConfig | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Score the run's semantic field on the label frames; returns the summary (and the sweep grid)."""
+    """Score the run's semantic field on the label frames; returns the summary (and the sweep grid).
+
+    `cfg` defaults to the run's recorded config (its decoding temperature and canonical phrases), `runtime`
+    to its resolved runtime section."""
     from sadgs.errors import SadgsError, input_error
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
     from sadgs.io import write_json, write_text
-    from sadgs.pipeline.report import write_run_report
     from sadgs.query.field import SemanticField
+    from sadgs.runs import RunFolder
+    from sadgs.runtime import start_runtime
 
-    query = query or QueryConfig()
-    text_encoder = text_encoder or TextEncoderConfig()
     protocol = get_protocol(protocol_name)
     if sweep is not None and protocol.closed_set:
         raise SadgsError(f"--sweep varies the mask threshold, which the closed-set protocol {protocol.name!r} does not have")
     labels = Path(labels)
     if not labels.is_dir():
         raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
-    field_ = SemanticField.open(Path(run_dir), query, text_encoder)
+    if cfg is None:
+        if not Path(run_dir).is_dir():
+            raise input_error(run_dir, "run folder not found")
+        cfg = RunFolder(run_dir).load_config()
+    runtime = runtime or start_runtime(cfg.runtime)
+    temperature = cfg.decoding.temperature
+    field_ = SemanticField.open(Path(run_dir), cfg, runtime)
     size = (field_.cameras[0].height, field_.cameras[0].width)
     label_frames = read_protocol_labels(protocol, labels, size if protocol.labels != "lerf" else None)
     pairs = frames_to_cameras(label_frames, field_.cameras, frames, labels)
@@ -219,52 +241,55 @@ def evaluate_run(
     out_dir = run.root / "eval"
     with run.stage(eval_stage_name(protocol.name)) as record:
         rendered = render_label_frames(field_, pairs, progress)
-        maps_for = rendered.maps_for(rendered.decode(field_, query.temperature))
+        maps_for = rendered.maps_for(rendered.decode(field_, temperature))
         result = score_frames(protocol, rendered.frames, maps_for, progress=progress)
         summary = {"protocol": protocol.name, "description": protocol.summary, "labels": labels.resolve(),
-                   "frames_selection": frames, "temperature": query.temperature,
-                   "canonical_phrases": list(query.canonical_phrases), "encoder": field_.encoder.name, **result.to_dict()}
-        write_json(record.output(out_dir / f"{protocol.name}.json"), summary)
-        write_text(record.output(out_dir / f"{protocol.name}.md"), result_markdown(result, frames, query.temperature))
-        record.metrics.update({k: v for k, v in result.summary().items() if k != "protocol"}, labels=str(labels.resolve()),
-                              frames_selection=frames)
+                   "frames_selection": frames, "temperature": temperature,
+                   "canonical_phrases": list(cfg.decoding.canonical_phrases), "encoder": field_.encoder.name,
+                   **result.to_dict()}
         if sweep is not None:
             grid = sweep_grid(field_, rendered, protocol, sweep, progress)
             write_json(record.output(out_dir / f"{protocol.name}_sweep.json"), grid)
             plot_sweep(record.output(out_dir / f"{protocol.name}_sweep.png"), grid)
             summary["sweep"] = grid
-    write_run_report(run)
+        write_text(record.output(out_dir / f"{protocol.name}.md"), result_markdown(result, frames, temperature))
+        write_json(record.output(out_dir / f"{protocol.name}.json"), summary)
+        record.metrics.update({k: v for k, v in result.summary().items() if k != "protocol"}, labels=str(labels.resolve()),
+                              frames_selection=frames, temperature=temperature)
     return summary
 
 
 @dataclass
 class EvalCommand:
     """Score a run's semantic field with a published protocol: render the label frames, decode relevancy per
-    labelled query, score; optionally sweep the decoding temperature T and the foreground threshold f_fg."""
+    labelled query with the run's temperature and canonical phrases, score; optionally sweep T and the mask
+    threshold."""
 
     run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
     labels: Path
     """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder."""
-    protocol: str = "lerf-ovs"
-    """lerf-ovs, lerf-ovs-v2, mip360-gags, 3d-ovs or 3d-ovs-v2."""
+    protocol: ProtocolName = "lerf-ovs"
+    """The published protocol to score with (see the README's "Evaluation protocols")."""
     frames: FrameSelection = "all"
     """Which labelled frames to score: all, or only those whose camera is a train or test view."""
     sweep: bool = False
-    """Also score mIoU over the grid --sweep-grid.temperatures × --sweep-grid.foreground-thresholds."""
+    """Also score mIoU over the grid --sweep-grid.temperatures × --sweep-grid.mask-thresholds."""
     sweep_grid: SweepConfig = field(default_factory=SweepConfig)
-    query: QueryConfig = field(default_factory=QueryConfig)
-    text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
-    """Device and batch size only: the encoder is the one φ was trained against (head.json)."""
-    preset: PresetName = "paper"
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
 
     def run(self) -> int:
-        summary = evaluate_run(self.run_dir, self.protocol, self.labels, self.frames, self.query, self.text_encoder,
-                               self.sweep_grid if self.sweep else None)
+        from sadgs.config import with_sections
+        from sadgs.runs import RunFolder
+
+        cfg = with_sections(RunFolder(self.run_dir).load_config(), self)
+        summary = evaluate_run(self.run_dir, self.protocol, self.labels, self.frames, cfg,
+                               sweep=self.sweep_grid if self.sweep else None)
         print((self.run_dir / "eval" / f"{summary['protocol']}.md").read_text())
         if "sweep" in summary:
             best = summary["sweep"]["best"]
-            print(f"sweep: best mIoU {100 * best['miou']:.2f}% at T={best['temperature']:g}, f_fg={best['foreground_threshold']:g} "
-                  f"→ {self.run_dir / 'eval' / (summary['protocol'] + '_sweep.png')}")
-        print(f"wrote {self.run_dir / 'eval' / (summary['protocol'] + '.json')} and {self.run_dir / 'report.md'}")
+            print(f"sweep: best mIoU {100 * best['miou']:.2f}% at T={best['temperature']:g}, mask threshold "
+                  f"{best['mask_threshold']:g} → {self.run_dir / 'eval' / (summary['protocol'] + '_sweep.png')}")
+        print(f"wrote {self.run_dir / 'eval' / (summary['protocol'] + '.json')}")
         return 0

@@ -8,30 +8,39 @@ from typing import Annotated
 
 import tyro
 
-from sadgs.config import DataConfig, GeometryConfig, PresetName
+from sadgs.config import DataConfig, GeometryConfig, PresetName, RuntimeConfig
 
 
 @dataclass
 class GeometryCommand:
-    """Train 3D Gaussian Splatting on a scene's photos into RUN/geometry (point_cloud.ply, checkpoint.pt,
-    metrics.json, renders/, training_curve.png)."""
+    """Train 3D Gaussian Splatting on a capture's photos into RUN/geometry (point_cloud.ply, checkpoint.pt,
+    metrics.json, renders/, training_curve.png), or import a trained splat with --geometry.from-ply."""
 
-    scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="DATA")]]
-    """Scene folder (COLMAP, LLFF or transforms.json)."""
-    out: Path = Path("run")
-    """Run folder to write."""
+    scene: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA")]
+    """Capture folder (COLMAP, LLFF or transforms.json)."""
+    out: Path
+    """Run folder to write (an existing run's recorded config is the starting point)."""
     resume: bool = False
     """Continue the interrupted run in --out from its checkpoint (with the settings stored there)."""
     preset: PresetName = "paper"
-    """`paper` (30k iterations, the 3DGS defaults) or `demo` (small and fast, for the embedded scene)."""
+    """Starting values of a new run: `paper` (30k iterations, the 3DGS defaults) or `demo` (small and fast)."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
 
     def run(self) -> int:
+        from sadgs.config import preset, with_sections
         from sadgs.geometry.stage import run_geometry
+        from sadgs.runs import RunFolder
+        from sadgs.runtime import start_runtime
 
-        metrics = run_geometry(self.scene, self.out, self.data, self.geometry, resume=self.resume,
-                               preset_name=self.preset)
+        run = RunFolder(self.out)
+        run.check_scene(self.scene)
+        base = run.load_config() if run.has_config() else preset(self.preset)
+        cfg = with_sections(base, self)
+        runtime = start_runtime(cfg.runtime)
+        print(f"sadgs geometry: {runtime.describe()}")
+        metrics = run_geometry(self.scene, self.out, cfg, runtime, resume=self.resume)
         ssim_text = f"{metrics['ssim']:.4f}" if metrics["ssim"] is not None else "n/a"
         psnr_text = f"{metrics['psnr']:.2f} dB" if metrics["psnr"] is not None else "n/a (no test views)"
         print(f"geometry: {metrics['n_gaussians']} Gaussians after {metrics['iterations']} iterations; "

@@ -6,33 +6,21 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Optional
 
-from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, from_dict, preset, to_dict
+from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, differences, from_dict
 from sadgs.errors import input_error
 from sadgs.io import write_json
 from sadgs.runs import RunFolder
+from sadgs.runtime import Runtime
 
 STAGE = "geometry"
 
 
-def _differences(a: Any, b: Any, prefix: str) -> list[str]:
-    da, db = to_dict(a), to_dict(b)
-    out = []
-
-    def walk(x: dict, y: dict, path: str) -> None:
-        for key in x:
-            if isinstance(x[key], dict):
-                walk(x[key], y.get(key, {}), f"{path}.{key}")
-            elif x[key] != y.get(key):
-                out.append(f"{path}.{key}")
-
-    walk(da, db, prefix)
-    return out
-
-
-def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfig, *, resume: bool = False,
-                 preset_name: str = "paper", on_step: Optional[Any] = None, progress: bool = True,
-                 device: str = "cpu") -> dict[str, Any]:
+def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runtime, *, resume: bool = False,
+                 on_step: Optional[Any] = None, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) the RGB Gaussian field of the scene at `data` into `out/geometry`; return metrics.
+
+    `pipeline` is the run's whole config (its data and geometry sections drive this stage; it is recorded
+    as the run's config.json), `runtime` the resolved device and backend.
 
     KeyboardInterrupt (Ctrl-C, or raised by `on_step`) writes `checkpoint.pt`, marks the stage interrupted
     and propagates; `resume=True` continues from that checkpoint with the configuration stored in it.
@@ -43,6 +31,7 @@ def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfi
     from sadgs.scene import load_scene
 
     run = RunFolder(out)
+    cfg, data_cfg = pipeline.geometry, pipeline.data
     stage_dir = run.root / STAGE
     checkpoint_path = stage_dir / "checkpoint.pt"
     state = None
@@ -50,9 +39,9 @@ def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfi
         state = load_checkpoint(checkpoint_path)
         saved_cfg = from_dict(GeometryConfig, state["geometry_config"])
         saved_data = from_dict(DataConfig, state["data_config"])
-        ignored = _differences(cfg, saved_cfg, "geometry") + _differences(data_cfg, saved_data, "data")
+        ignored = differences(cfg, saved_cfg, "geometry") + differences(data_cfg, saved_data, "data")
         if ignored:
-            print(f"resuming with the checkpoint's settings; ignoring the command line's {', '.join(ignored)}")
+            print(f"resuming with the checkpoint's settings (command line → checkpoint): {', '.join(ignored)}")
         cfg, data_cfg = saved_cfg, saved_data
     elif checkpoint_path.exists() and run.stage_status(STAGE) in ("running", "interrupted"):
         raise input_error(checkpoint_path, "an unfinished geometry run is here",
@@ -60,11 +49,10 @@ def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfi
 
     scene = load_scene(Path(data), data_cfg)
     run.set_data(data)
-    pipeline = run.load_config() if run.config_path.exists() else preset(preset_name)
     run.save_config(dataclasses.replace(pipeline, data=data_cfg, geometry=cfg))
 
     with run.stage(STAGE) as rec:
-        trainer = GeometryTrainer(scene, cfg, data_cfg, device=device)
+        trainer = GeometryTrainer(scene, cfg, data_cfg, runtime)
         if state is not None:
             trainer.load_state_dict(state, checkpoint_path)
         trainer.train(checkpoint_path=checkpoint_path, on_step=on_step, progress=progress)
@@ -90,6 +78,7 @@ def run_geometry(data: Path, out: Path, data_cfg: DataConfig, cfg: GeometryConfi
             "train_seconds": round(trainer.train_seconds, 3),
             "it_per_s": round(trainer.step / trainer.train_seconds, 3) if trainer.train_seconds > 0 else None,
             "backend": trainer.backend_used,
+            "device": str(runtime.device),
             "resolution": [scene.cameras[0].width, scene.cameras[0].height],
             "views": evaluation["views"],
         }

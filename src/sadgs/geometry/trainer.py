@@ -29,6 +29,7 @@ from sadgs.geometry.images import ImageCache
 from sadgs.geometry.init import initial_gaussians
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.io import atomic_path
+from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera, Scene
 
 CHECKPOINT_FORMAT = 1
@@ -78,13 +79,14 @@ class _InterruptRequest:
 class GeometryTrainer:
     """Holds the Gaussians, their optimizers and the densification state of one geometry run."""
 
-    def __init__(self, scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, device: str = "cpu"):
+    def __init__(self, scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, runtime: Runtime):
         from sadgs.render import camera_tensors
 
         self.scene = scene
         self.cfg = cfg
         self.data_cfg = data_cfg
-        self.device = torch.device(device)
+        self.runtime = runtime
+        self.device = runtime.device
         self.cameras: list[Camera] = scene.train_cameras
         if not self.cameras:
             raise input_error(scene.root, "no training views (every image is a test view)",
@@ -106,8 +108,8 @@ class GeometryTrainer:
         self.strategy.check_sanity(self.params, self.optimizers)
         self.strategy_state: dict[str, Any] = self.strategy.initialize_state(scene_scale=self.extent)
         self.step = 0
-        self.backend_used = cfg.backend
-        """The rasterizer backend that ran ('auto' resolved), for the metrics."""
+        self.backend_used = runtime.backend
+        """The rasterizer backend that ran, for the metrics."""
         self.history: list[dict[str, float]] = []
         self.train_seconds = 0.0
         self._window: list[tuple[float, float]] = []
@@ -160,7 +162,7 @@ class GeometryTrainer:
         return rasterize(
             p["means"], F.normalize(p["quats"], dim=-1), torch.exp(p["scales"]), torch.sigmoid(p["opacities"]),
             coeffs, viewmats, Ks, width, height, sh_degree=sh_degree,
-            backgrounds=background.to(self.device).expand(viewmats.shape[0], 3), backend=self.cfg.backend,
+            backgrounds=background.to(self.device).expand(viewmats.shape[0], 3), backend=self.runtime.backend,
         )
 
     def train_step(self) -> tuple[float, float]:
@@ -173,7 +175,7 @@ class GeometryTrainer:
         out = self.render(self.viewmats[i : i + 1], self.Ks[i : i + 1], cam.width, cam.height,
                           active_sh_degree(cfg, step), self.background(step))
         meta = out.meta
-        self.backend_used = str(meta.get("backend", cfg.backend))
+        self.backend_used = str(meta.get("backend", self.runtime.backend))
         self.strategy.step_pre_backward(self.params, self.optimizers, self.strategy_state, step, meta)
         image = out.colors[0]
         l1 = torch.abs(image - target).mean()

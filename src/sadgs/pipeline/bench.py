@@ -20,10 +20,11 @@ import tyro
 
 from sadgs.config import (
     DataConfig,
+    DecodingConfig,
     GeometryConfig,
     PipelineConfig,
     PresetName,
-    QueryConfig,
+    RuntimeConfig,
     SemanticConfig,
     preset,
     with_sections,
@@ -133,7 +134,7 @@ def run_bench(
         scene_dir, labels = ensure_scene(base, spec, seed, progress)
         seed_cfg = demo_config(scene_dir, cfg)
         print(f"sadgs bench: seed {seed}: geometry and priors", flush=True)
-        seconds[str(seed)] = run_pipeline(scene_dir, base.root, seed_cfg, preset_name="demo", progress=progress,
+        seconds[str(seed)] = run_pipeline(scene_dir, base.root, seed_cfg, progress=progress,
                                           stop_after="priors")
         per_seed[str(seed)] = {}
         for name in variants:
@@ -141,7 +142,7 @@ def run_bench(
             print(f"sadgs bench: seed {seed}: {name}", flush=True)
             variant_cfg = dataclasses.replace(seed_cfg, semantic=VARIANTS[name](seed_cfg.semantic))
             ran = run_pipeline(scene_dir, run.root, variant_cfg, labels=labels, protocol="lerf-ovs", frames="test",
-                               preset_name="demo", progress=progress)
+                               progress=progress)
             seconds[str(seed)].update({f"{name}: {k}": v for k, v in ran.items()})
             per_seed[str(seed)][name] = variant_numbers(run)
     table, summary = bench_table(per_seed, variants)
@@ -162,7 +163,7 @@ class BenchCommand:
 
     suite: tyro.conf.Positional[Literal["synthetic"]]
     """Benchmark suite (only `synthetic`: the generated tabletop scenes)."""
-    out: Path = Path("runs/bench")
+    out: Path
     """Folder for the per-seed runs, bench.md and bench.json."""
     spec: Optional[Path] = None
     """Synthetic scene spec (YAML); default: the shipped tabletop spec."""
@@ -170,10 +171,12 @@ class BenchCommand:
     variants: tuple[str, ...] = tuple(VARIANTS)
     """Variants to run (default: all)."""
     preset: PresetName = "demo"
+    """Starting values of every run: `demo` (small and fast, deterministic) or `paper`."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
-    query: QueryConfig = field(default_factory=QueryConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
 
     def run(self) -> int:
         cfg = with_sections(preset(self.preset), self)

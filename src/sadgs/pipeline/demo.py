@@ -11,21 +11,25 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Annotated, Any, Optional, Sequence
+
+import tyro
 
 from sadgs.config import (
     DataConfig,
+    DecodingConfig,
     GeometryConfig,
     PipelineConfig,
     PresetName,
     QueryConfig,
+    RuntimeConfig,
     SemanticConfig,
     preset,
     with_sections,
 )
 from sadgs.runs import RunFolder
 
-DEMO_PROMPTS = ("red mug", "egg", "green apple")
+DEMO_QUERIES = ("red mug", "egg", "green apple")
 """Queries shown in the report: two of the scene's look-alike pairs (mugs, apples) and a nested object."""
 SCENE_STAGE = "scene"
 
@@ -64,19 +68,17 @@ def run_demo(
     *,
     spec: Optional[Path] = None,
     seed: int = 0,
-    prompts: Sequence[str] = DEMO_PROMPTS,
+    queries: Sequence[str] = DEMO_QUERIES,
     progress: bool = True,
 ) -> dict[str, Any]:
     """The whole demo into `out`; returns report.json's content."""
     from sadgs.io import read_json
-    from sadgs.pipeline.report import write_run_report
     from sadgs.pipeline.run import run_pipeline
 
     run = RunFolder(out)
     scene_dir, labels = ensure_scene(run, spec, seed, progress)
     run_pipeline(scene_dir, out, demo_config(scene_dir, cfg), labels=labels, protocol="lerf-ovs", frames="test",
-                 queries=prompts, preset_name="demo", progress=progress)
-    write_run_report(run, title="sadgs demo")
+                 queries=queries, progress=progress)
     return read_json(run.root / "report.json")
 
 
@@ -86,23 +88,26 @@ class DemoCommand:
     tracker masks and descriptions, SAD + GSFL, queries, LERF-OVS evaluation on the held-out views; writes
     DIR/report.md (numbers, stage times, query overlays, anchor similarity, GSFL curves) and DIR/report.json."""
 
-    out: Path = Path("runs/demo")
+    out: Path
     """Folder of the demo: DIR/scene (generated) and the run (DIR/geometry, ..., DIR/report.md)."""
     spec: Optional[Path] = None
     """Synthetic scene spec (YAML, see `sadgs synth`); default: the shipped tabletop spec."""
     seed: int = 0
     """Seed of the scene's noise (sparse points, tracker errors, description outliers)."""
-    prompts: tuple[str, ...] = DEMO_PROMPTS
-    """Queries whose overlays go into the report."""
+    queries: Annotated[tuple[str, ...], tyro.conf.arg(metavar="TEXT")] = DEMO_QUERIES
+    """Texts to query after training; their overlays go into the report."""
     preset: PresetName = "demo"
+    """Starting values: `demo` (small and fast, deterministic) or `paper`."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
 
     def run(self) -> int:
         cfg = with_sections(preset(self.preset), self)
-        numbers = run_demo(self.out, cfg, spec=self.spec, seed=self.seed, prompts=self.prompts)
+        numbers = run_demo(self.out, cfg, spec=self.spec, seed=self.seed, queries=self.queries)
         stages = numbers["stages"]
         sem, geo = numbers["semantic"], numbers["geometry"]
         print("stage times: " + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items() if v is not None)

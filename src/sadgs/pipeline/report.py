@@ -82,15 +82,16 @@ def _query_section(run: RunFolder) -> list[str]:
         overlays = sorted(folder.glob("*_overlay.png"))[:OVERLAYS_PER_QUERY]
         g = summary.get("gaussian", {})
         lines += [f"**\"{summary['query']}\"**: {g.get('selected', '?')} of {g.get('total', '?')} Gaussians above "
-                  f"f_fg = {summary.get('foreground_threshold')}; most relevant Gaussian r = {g.get('relevancy', '?')}", ""]
+                  f"relevancy {summary.get('relevancy_threshold')}; most relevant Gaussian r = {g.get('relevancy', '?')}", ""]
         lines += [" ".join(f"![{summary['query']} {p.stem}]({p.relative_to(run.root).as_posix()})" for p in overlays), ""]
     return (["## Queries", ""] + lines) if lines else []
 
 
-def write_run_report(run: RunFolder, title: str = "sadgs run") -> Path:
+def write_run_report(run: RunFolder) -> Path:
     """Write `RUN/report.md` and `RUN/report.json` from the run's current contents; returns the .md path."""
     numbers = report_numbers(run)
     manifest = run.manifest()
+    title = "sadgs demo" if "scene" in manifest.get("stages", {}) else "sadgs run"
     lines = [f"# {title}: {run.root.name}", ""]
     if manifest.get("data"):
         lines += [f"Scene: `{manifest['data']}`", ""]

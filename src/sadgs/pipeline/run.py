@@ -19,17 +19,24 @@ import tyro
 from sadgs.config import (
     AnchorConfig,
     DataConfig,
+    DecodingConfig,
     GeometryConfig,
     PipelineConfig,
     PresetName,
     PriorsConfig,
     QueryConfig,
+    RuntimeConfig,
     SemanticConfig,
     TextEncoderConfig,
     with_sections,
 )
-from sadgs.evaluation.run_eval import FrameSelection
+from sadgs.evaluation.run_eval import FrameSelection, ProtocolName
 from sadgs.runs import RunFolder
+from sadgs.runtime import Runtime
+
+BYTES_PER_GAUSSIAN = 1300
+"""Disk per Gaussian over a run: the geometry PLY (59 float32) and its checkpoint with two Adam moments
+(3 × 59 float32), the semantic PLY (75 float32) and its checkpoint (3 × 16 float32)."""
 
 
 def _say(message: str) -> None:
@@ -41,83 +48,120 @@ def _resumable(run: RunFolder, stage: str) -> bool:
     return run.stage_status(stage) in ("running", "interrupted") and (run.root / stage / "checkpoint.pt").is_file()
 
 
-def check_same_scene(run: RunFolder, data: Path) -> None:
-    """A run folder belongs to one scene: refuse to mix another scene's stages into it."""
-    from sadgs.errors import input_error
-
-    recorded = run.manifest().get("data")
-    if recorded and Path(recorded) != Path(data).resolve():
-        raise input_error(run.root, f"this run was made from {recorded}, not {Path(data).resolve()}",
-                          "pass the same scene, or another --out for a new run")
-
-
 STAGE_SECTIONS = {"geometry": ("data", "geometry"), "priors": ("priors", "text_encoder", "anchors"), "semantic": ("semantic",)}
 """The config sections each stage was made with: they stay as recorded while the stage is complete (the masks
 and the semantic field must keep the resolution the geometry was trained at, the field its anchors)."""
 
 
 def prepare_config(run: RunFolder, cfg: PipelineConfig) -> PipelineConfig:
-    """The config this invocation runs with: the command line's, except the sections of complete stages."""
-    if run.config_path.exists():
+    """The config this invocation runs with: the given one, except the sections of complete stages."""
+    if run.has_config():
         recorded = run.load_config()
         for stage, sections in STAGE_SECTIONS.items():
             if run.is_complete(stage):
                 cfg = dataclasses.replace(cfg, **{s: getattr(recorded, s) for s in sections})
-    run.save_config(cfg)
     return cfg
 
 
-def ensure_geometry(run: RunFolder, data: Path, cfg: PipelineConfig, preset_name: str, progress: bool = True) -> None:
+def estimated_run_bytes(scene: Any, cfg: PipelineConfig) -> int:
+    """A generous estimate of what a run writes: masks and renders per image, and its Gaussians' files."""
+    pixels = sum(c.width * c.height for c in scene.cameras)
+    initial = len(scene.points) if scene.points is not None and len(scene.points) else cfg.geometry.init_random_points
+    densify = cfg.geometry.densify
+    grows = densify.refine_stop_iter > densify.refine_start_iter and cfg.geometry.from_ply is None
+    gaussians = max(densify.max_gaussians, initial) if grows else initial
+    return 3 * pixels + BYTES_PER_GAUSSIAN * gaussians
+
+
+def check_free_disk(run: RunFolder, needed: int) -> None:
+    import shutil
+
+    from sadgs.errors import input_error
+
+    probe = run.root
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < needed:
+        raise input_error(run.root, f"{free / 2**30:.2f} GiB free on its disk, the run may write up to "
+                          f"{needed / 2**30:.2f} GiB", "free some space or pass another --out")
+
+
+def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, *, labels: Optional[Path], protocol: str,
+              frames: FrameSelection, queries: Sequence[str]) -> PipelineConfig:
+    """Everything that can be checked before the first stage starts: the capture, an imported PLY, the priors'
+    specs and files, the text encoder, the labels, the queries and the free disk. Returns the config with the
+    priors' specs resolved to paths (what config.json records)."""
+    from sadgs.evaluation.run_eval import check_labels
+    from sadgs.priors.stage import preflight_priors
+    from sadgs.query.field import check_query
+    from sadgs.scene import load_scene
+
+    for text in queries:
+        check_query(text)
+    scene = load_scene(data, cfg.data)
+    if cfg.geometry.from_ply is not None and not run.is_complete("geometry"):
+        from sadgs.gaussians.ply import load_ply
+
+        load_ply(cfg.geometry.from_ply)
+    if not run.is_complete("priors"):
+        cfg = dataclasses.replace(cfg, priors=preflight_priors(cfg.priors, scene))
+    if labels is not None:
+        check_labels(protocol, Path(labels), scene, frames)
+    if not run.is_complete("semantic"):
+        check_free_disk(run, estimated_run_bytes(scene, cfg))
+    return cfg
+
+
+def ensure_geometry(run: RunFolder, data: Path, cfg: PipelineConfig, runtime: Runtime, progress: bool) -> None:
     from sadgs.geometry.stage import run_geometry
 
-    run_geometry(data, run.root, cfg.data, cfg.geometry, resume=_resumable(run, "geometry"), preset_name=preset_name,
-                 progress=progress)
+    run_geometry(data, run.root, cfg, runtime, resume=_resumable(run, "geometry"), progress=progress)
 
 
-def ensure_priors(run: RunFolder, data: Path, cfg: PipelineConfig, preset_name: str, progress: bool = True) -> None:
-    from sadgs.priors.stage import check_specs, run_priors
+def ensure_priors(run: RunFolder, data: Path, cfg: PipelineConfig, runtime: Runtime, progress: bool) -> None:
+    from sadgs.priors.stage import run_priors
 
-    check_specs(cfg.priors)
-    run.save_config(dataclasses.replace(run.load_config(), priors=cfg.priors, text_encoder=cfg.text_encoder,
-                                        anchors=cfg.anchors))
-    run_priors(data, run, run.load_config())
+    run_priors(data, run, cfg, runtime)
 
 
-def ensure_semantic(run: RunFolder, data: Path, cfg: PipelineConfig, preset_name: str, progress: bool = True) -> None:
+def ensure_semantic(run: RunFolder, data: Path, cfg: PipelineConfig, runtime: Runtime, progress: bool) -> None:
     from sadgs.semantic.stage import run_semantic
 
-    run_semantic(run.root, cfg.semantic, resume=_resumable(run, "semantic"), progress=progress)
+    run_semantic(run.root, cfg.semantic, runtime, resume=_resumable(run, "semantic"), progress=progress)
 
 
-def run_queries(run: RunFolder, prompts: Sequence[str], cfg: PipelineConfig) -> None:
-    """`sadgs query` for each prompt (relevancy, mask and overlay per test view), recorded as the stage `query`."""
-    import contextlib
-    import io
-
-    from sadgs.query.commands import query_slug
+def run_queries(run: RunFolder, queries: Sequence[str], cfg: PipelineConfig, runtime: Runtime) -> None:
+    """`sadgs query` for each text (relevancy, mask and overlay per test view), recorded as the stage `query`."""
     from sadgs.query.stage import run_query
 
     with run.stage("query") as record:
-        for prompt in prompts:
-            with contextlib.redirect_stdout(io.StringIO()):  # run_query prints one line per view
-                run_query(run.root, prompt, (), cfg.query, cfg.text_encoder)
-            record.output(run.root / "query" / query_slug(prompt) / "query.json")
-        record.metrics["prompts"] = list(prompts)
+        run_query(run.root, queries, (), cfg, runtime, verbose=False)
+        for text in queries:
+            record.output(run.query_dir(text) / "query.json")
+        record.metrics.update(queries=list(queries), temperature=cfg.decoding.temperature,
+                              relevancy_threshold=cfg.query.relevancy_threshold)
 
 
-def queries_complete(run: RunFolder, prompts: Sequence[str]) -> bool:
-    return run.is_complete("query") and run.manifest()["stages"]["query"].get("metrics", {}).get("prompts") == list(prompts)
+def queries_complete(run: RunFolder, queries: Sequence[str], cfg: PipelineConfig) -> bool:
+    """Complete, for the same texts and decoding settings (otherwise they are redone)."""
+    if not run.is_complete("query"):
+        return False
+    metrics = run.manifest()["stages"]["query"].get("metrics", {})
+    return (metrics.get("queries") == list(queries) and metrics.get("temperature") == cfg.decoding.temperature
+            and metrics.get("relevancy_threshold") == cfg.query.relevancy_threshold)
 
 
-def eval_complete(run: RunFolder, protocol: str, labels: Path, frames: str) -> bool:
-    """Complete, and made from the same labels and frame selection (otherwise it is redone)."""
+def eval_complete(run: RunFolder, protocol: str, labels: Path, frames: str, cfg: PipelineConfig) -> bool:
+    """Complete, and made from the same labels, frame selection and temperature (otherwise it is redone)."""
     from sadgs.evaluation.run_eval import eval_stage_name
 
     name = eval_stage_name(protocol)
     if not run.is_complete(name):
         return False
     metrics = run.manifest()["stages"][name].get("metrics", {})
-    return metrics.get("labels") == str(Path(labels).resolve()) and metrics.get("frames_selection") == frames
+    return (metrics.get("labels") == str(Path(labels).resolve()) and metrics.get("frames_selection") == frames
+            and metrics.get("temperature") == cfg.decoding.temperature)
 
 
 def run_pipeline(
@@ -129,17 +173,19 @@ def run_pipeline(
     protocol: str = "lerf-ovs",
     frames: FrameSelection = "all",
     queries: Sequence[str] = (),
-    preset_name: str = "paper",
     progress: bool = True,
     stop_after: Optional[str] = None,
 ) -> dict[str, float]:
     """Run (or resume) every stage of a run folder; returns {stage: seconds} of the stages this call ran.
 
-    `stop_after` ends the pipeline after the named stage (the benchmark shares geometry and priors)."""
+    Everything that can fail on the user's input is checked first (`preflight`), so a bad flag fails in
+    seconds, not after geometry has trained. `stop_after` ends the pipeline after the named stage (the
+    benchmark shares geometry and priors)."""
     from sadgs.errors import SadgsError, input_error
     from sadgs.evaluation.protocols import get_protocol
     from sadgs.evaluation.run_eval import eval_stage_name, evaluate_run
     from sadgs.pipeline.report import write_run_report
+    from sadgs.runtime import start_runtime
 
     data, run = Path(data), RunFolder(out)
     if not data.is_dir():
@@ -148,18 +194,25 @@ def run_pipeline(
         get_protocol(protocol)
         if not Path(labels).is_dir():
             raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
-    check_same_scene(run, data)
+    run.check_scene(data)
+    runtime = start_runtime(cfg.runtime)
     cfg = prepare_config(run, cfg)
+    cfg = preflight(data, run, cfg, labels=labels, protocol=protocol, frames=frames, queries=queries)
+    run.save_config(cfg)
+    if not run.manifest().get("data"):
+        run.set_data(data)
+    _say(runtime.describe())
+    stage_fns = (("geometry", ensure_geometry), ("priors", ensure_priors), ("semantic", ensure_semantic))
     steps: list[tuple[str, Callable[[], Any], Callable[[], bool]]] = [
-        (name, (lambda fn=fn: fn(run, data, cfg, preset_name, progress)), (lambda name=name: run.is_complete(name)))
-        for name, fn in (("geometry", ensure_geometry), ("priors", ensure_priors), ("semantic", ensure_semantic))
+        (name, (lambda fn=fn: fn(run, data, cfg, runtime, progress)), (lambda name=name: run.is_complete(name)))
+        for name, fn in stage_fns
     ]
     if queries:
-        steps.append(("query", lambda: run_queries(run, queries, cfg), lambda: queries_complete(run, queries)))
+        steps.append(("query", lambda: run_queries(run, queries, cfg, runtime), lambda: queries_complete(run, queries, cfg)))
     if labels is not None:
         steps.append((eval_stage_name(protocol),
-                      lambda: evaluate_run(run.root, protocol, Path(labels), frames, cfg.query, cfg.text_encoder, progress=progress),
-                      lambda: eval_complete(run, protocol, Path(labels), frames)))
+                      lambda: evaluate_run(run.root, protocol, Path(labels), frames, cfg, runtime, progress=progress),
+                      lambda: eval_complete(run, protocol, Path(labels), frames, cfg)))
     if stop_after is not None and stop_after not in [s[0] for s in steps]:
         raise SadgsError(f"unknown stage {stop_after!r} to stop after (stages: {', '.join(s[0] for s in steps)})")
     seconds: dict[str, float] = {}
@@ -181,35 +234,39 @@ def run_pipeline(
 
 @dataclass
 class RunCommand:
-    """Run every stage on a scene: geometry → priors → semantic → (queries) → (eval with --labels). Stages whose
-    outputs are complete are skipped, so rerunning an interrupted command resumes it."""
+    """Run every stage on a capture: geometry → priors → semantic → (queries) → (eval with --labels). Stages
+    whose outputs are complete are skipped, so rerunning an interrupted command resumes it. Bad input fails
+    before the first stage starts."""
 
     scene: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA")]
-    """Scene folder (COLMAP, LLFF or transforms.json)."""
+    """Capture folder (COLMAP, LLFF or transforms.json)."""
     out: Path
-    """Run folder (created, or resumed when it exists)."""
+    """Run folder (created, or resumed when it exists: then its recorded config is the starting point)."""
     labels: Optional[Path] = None
     """Evaluation labels (LERF-OVS frame_*.json folder or 3D-OVS scene); no evaluation without them."""
-    protocol: str = "lerf-ovs"
-    """Evaluation protocol (with --labels): lerf-ovs, lerf-ovs-v2, mip360-gags, 3d-ovs, 3d-ovs-v2."""
+    protocol: ProtocolName = "lerf-ovs"
+    """Evaluation protocol (with --labels)."""
     frames: FrameSelection = "all"
     """Labelled frames to score: all, or those whose camera is a train or test view."""
-    queries: tuple[str, ...] = ()
+    queries: Annotated[tuple[str, ...], tyro.conf.arg(metavar="TEXT")] = ()
     """Texts to query after training (relevancy maps, masks and overlays of the test views)."""
     preset: PresetName = "paper"
+    """Starting values of a new run: `paper` (the paper's iterations) or `demo` (small and fast)."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
     text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
 
-    def pipeline_config(self) -> PipelineConfig:
-        return with_sections(PipelineConfig(), self)
-
     def run(self) -> int:
-        run_pipeline(self.scene, self.out, self.pipeline_config(), labels=self.labels, protocol=self.protocol,
-                     frames=self.frames, queries=self.queries, preset_name=self.preset)
+        from sadgs.config import preset
+
+        cfg = with_sections(preset(self.preset), self)
+        run_pipeline(self.scene, self.out, cfg, labels=self.labels, protocol=self.protocol, frames=self.frames,
+                     queries=self.queries)
         print(f"report: {self.out / 'report.md'}")
         return 0

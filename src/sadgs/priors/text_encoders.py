@@ -21,13 +21,16 @@ import re
 import warnings
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from sadgs.config import TextEncoderConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import atomic_path
+
+if TYPE_CHECKING:
+    import torch
 
 NAME_HELP = "use minilm, openclip:<arch>/<pretrained tag or checkpoint file>, or hf-clip:<model dir>"
 
@@ -288,10 +291,11 @@ def _load_backend(backend: str, target: str, pretrained: str, device: str, batch
     return HFCLIPEncoder(target, device=device, batch_size=batch_size)
 
 
-def get_text_encoder(cfg: TextEncoderConfig, cache_dir: Path | None = None) -> TextEncoder:
-    """Build the configured encoder; with `cache_dir`, wrap it in the per-(encoder, text) disk cache."""
+def get_text_encoder(cfg: TextEncoderConfig, cache_dir: Path | None = None, device: "torch.device | str" = "cpu") -> TextEncoder:
+    """Build the configured encoder on `device` (the runtime's); with `cache_dir`, wrap it in the
+    per-(encoder, text) disk cache."""
     backend, target, pretrained = parse_encoder_name(cfg.name)
     if backend == "hf-clip":
         target = str(Path(target).expanduser().resolve())
-    encoder = _load_backend(backend, target, pretrained, cfg.device, cfg.batch_size)
+    encoder = _load_backend(backend, target, pretrained, str(device), cfg.batch_size)
     return CachedTextEncoder(encoder, Path(cache_dir)) if cache_dir is not None else encoder

@@ -16,25 +16,31 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from sadgs.config import DataConfig, QueryConfig, TextEncoderConfig
+from sadgs.config import PipelineConfig, TextEncoderConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.gaussians.model import Gaussians
 from sadgs.priors.text_encoders import TextEncoder, get_text_encoder
 from sadgs.query.relevancy import FoldedQuery
-from sadgs.runs import RunFolder
+from sadgs.runs import RunFolder, text_cache_dir
+from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
 from sadgs.semantic.head import ProjectionHead
 
 
-def text_cache_dir(run_root: Path) -> Path:
-    """Where a run keeps its text embeddings (per encoder and text)."""
-    return Path(run_root) / "cache" / "text"
+MAX_QUERY_CHARS = 200
+"""A query is a short phrase; the text encoders truncate long inputs (MiniLM at 256 word pieces, CLIP at 77
+tokens) without a word, so a paragraph would be scored on its first words only."""
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+def check_query(text: str) -> str:
+    """The query text stripped; an empty or paragraph-long one is a one-line error."""
+    stripped = text.strip()
+    if not stripped:
+        raise SadgsError("empty query: give a text such as \"red apple\"")
+    if len(stripped) > MAX_QUERY_CHARS:
+        raise SadgsError(f"query of {len(stripped)} characters starting {stripped[:30]!r}: at most {MAX_QUERY_CHARS} "
+                         "(a short phrase such as \"red apple\")")
+    return stripped
 
 
 @dataclass
@@ -43,18 +49,21 @@ class SemanticField:
     gaussians: Gaussians
     head: ProjectionHead
     encoder_name: str
-    text_cfg: TextEncoderConfig
     cameras: list[Camera]
-    cfg: QueryConfig
-    device: torch.device
+    cfg: PipelineConfig
+    """The run's config (with this command's overrides): decoding, query and text-encoder sections."""
+    runtime: Runtime
+
+    @property
+    def device(self) -> torch.device:
+        return self.runtime.device
 
     @functools.cached_property
     def encoder(self) -> TextEncoder:
         """Loaded on first use, so that bad views or queries fail before a model loads."""
-        text_device = self.text_cfg.device if self.text_cfg.device != "auto" else str(self.device)
         encoder = get_text_encoder(
-            TextEncoderConfig(name=self.encoder_name, device=text_device, batch_size=self.text_cfg.batch_size),
-            text_cache_dir(self.run.root),
+            TextEncoderConfig(name=self.encoder_name, batch_size=self.cfg.text_encoder.batch_size),
+            text_cache_dir(self.run.root), self.device,
         )
         if encoder.dim != self.head.out_dim:
             raise input_error(
@@ -63,7 +72,7 @@ class SemanticField:
         return encoder
 
     @classmethod
-    def open(cls, run_dir: Path, cfg: QueryConfig, text_cfg: TextEncoderConfig) -> "SemanticField":
+    def open(cls, run_dir: Path, cfg: PipelineConfig, runtime: Runtime) -> "SemanticField":
         from sadgs.gaussians.ply import load_ply
         from sadgs.scene import load_scene
         from sadgs.semantic.head import load_head
@@ -72,7 +81,9 @@ class SemanticField:
         if not run.root.is_dir():
             raise input_error(run.root, "run folder not found")
         if not run.is_complete("semantic"):
-            raise SadgsError(f"{run.root}: no complete semantic stage (run `sadgs semantic {run.root}` first)")
+            status = run.stage_status("semantic")
+            state = f"the semantic stage is {status}" if status else "no semantic stage"
+            raise SadgsError(f"{run.root}: {state} (finish it with `sadgs semantic {run.root}` first)")
         semantic = run.root / "semantic"
         gaussians = load_ply(semantic / "point_cloud.ply")
         head, encoder_name = load_head(semantic)
@@ -81,10 +92,9 @@ class SemanticField:
             raise input_error(
                 semantic / "point_cloud.ply", f"has {got} f_sem_* features but φ expects {head.feature_dim}", "rerun `sadgs semantic`"
             )
-        device = resolve_device(cfg.device)
-        data_cfg = run.load_config().data if run.config_path.exists() else DataConfig()
-        scene = load_scene(run.data_path(), data_cfg)
-        return cls(run, gaussians.to(device), head.to(device).eval(), encoder_name, text_cfg, scene.cameras, cfg, device)
+        scene = load_scene(run.data_path(), cfg.data)
+        device = runtime.device
+        return cls(run, gaussians.to(device), head.to(device).eval(), encoder_name, scene.cameras, cfg, runtime)
 
     def select_views(self, names: Sequence[str]) -> list[Camera]:
         """Cameras by image name or stem; default: the test views, or all views when there are none."""
@@ -100,15 +110,16 @@ class SemanticField:
 
     def folded(self, queries: Sequence[str]) -> FoldedQuery:
         """The fast-path decoder for these query texts against the configured canonical phrases."""
-        texts = [q.strip() for q in queries]
-        if not texts or not all(texts):
-            raise SadgsError("empty query: give a text such as \"red apple\"")
-        if not self.cfg.canonical_phrases:
-            raise SadgsError("query.canonical_phrases is empty (the paper uses: object things stuff texture)")
-        if not self.cfg.temperature > 0:
-            raise SadgsError(f"query.temperature={self.cfg.temperature}: must be > 0 (the paper's default is 0.1)")
-        embeddings = self.encoder.encode(texts + list(self.cfg.canonical_phrases))
-        return FoldedQuery(self.head, embeddings[: len(texts)], embeddings[len(texts) :], self.cfg.temperature)
+        if not queries:
+            raise SadgsError("no query: give a text such as \"red apple\"")
+        texts = [check_query(q) for q in queries]
+        decoding = self.cfg.decoding
+        if not decoding.canonical_phrases:
+            raise SadgsError("--decoding.canonical-phrases is empty (the paper uses: object things stuff texture)")
+        if not decoding.temperature > 0:
+            raise SadgsError(f"--decoding.temperature {decoding.temperature}: must be > 0 (the paper's default is 0.1)")
+        embeddings = self.encoder.encode(texts + list(decoding.canonical_phrases))
+        return FoldedQuery(self.head, embeddings[: len(texts)], embeddings[len(texts) :], decoding.temperature)
 
     @torch.no_grad()
     def render_features(self, camera: Camera) -> torch.Tensor:
@@ -120,7 +131,8 @@ class SemanticField:
 
         trained = next((c for c in self.cameras if c.name == camera.name), camera)
         scale = math.sqrt(camera.width * camera.height / (trained.width * trained.height))
-        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.cfg.backend, pixel_scale=scale).colors[0]
+        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.runtime.backend,
+                                pixel_scale=scale).colors[0]
 
     def relevancy_maps(self, camera: Camera, folded: FoldedQuery) -> torch.Tensor:
         """(Q, H, W) relevancy of each folded query in one view."""
@@ -132,7 +144,7 @@ class SemanticField:
         features = self.gaussians.features
         rel = folded(features)
         rel = rel if not folded.single else rel[None]
-        opaque = self.gaussians.opacities >= self.cfg.min_opacity
+        opaque = self.gaussians.opacities >= self.cfg.query.min_opacity
         return rel * opaque[None].to(rel.dtype)
 
     def means(self) -> np.ndarray:

@@ -107,9 +107,9 @@ class FoldedQuery:
         return out[0] if self.single else out
 
 
-def segment(rel: ArrayLike, foreground_threshold: float) -> ArrayLike:
-    """The query's mask: relevancy above f_fg (pixels or Gaussians)."""
-    return rel > foreground_threshold
+def segment(rel: ArrayLike, threshold: float) -> ArrayLike:
+    """The query's mask: relevancy above the threshold (pixels or Gaussians)."""
+    return rel > threshold
 
 
 def localize(rel: ArrayLike) -> tuple[int, int]:

@@ -8,18 +8,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sadgs.config import QueryConfig, TextEncoderConfig
+from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError
 from sadgs.io import atomic_path, write_json
-from sadgs.query.commands import query_slug
-from sadgs.query.field import SemanticField
+from sadgs.query.field import SemanticField, check_query
 from sadgs.query.relevancy import localize, localize_3d, segment
-
-
-def _check_text(text: str) -> str:
-    if not text.strip():
-        raise SadgsError("empty query: give a text such as \"red apple\"")
-    return text.strip()
+from sadgs.runtime import Runtime
 
 
 def _write_png(path: Path, pixels: np.ndarray) -> None:
@@ -55,73 +49,88 @@ def overlay(image: np.ndarray, rel: np.ndarray, peak: tuple[int, int]) -> np.nda
     return out
 
 
-def run_query(run_dir: Path, text: str, views: Sequence[str], cfg: QueryConfig, text_cfg: TextEncoderConfig) -> dict[str, Any]:
-    """Relevancy, mask and 2D localization per view, and the 3D localization; returns the summary it writes."""
+def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: PipelineConfig, runtime: Runtime,
+              *, verbose: bool = True) -> list[dict[str, Any]]:
+    """Per query: relevancy, mask and 2D localization per view, and the 3D localization; returns the summaries
+    it writes to `RUN/query/<slug>/query.json`. Every text is checked before anything renders."""
     from tqdm import tqdm
 
     from sadgs.scene import load_image
 
-    text = _check_text(text)
-    field = SemanticField.open(run_dir, cfg, text_cfg)
+    texts = [check_query(t) for t in texts]
+    if not texts:
+        raise SadgsError("no query: give one with --queries \"red apple\"")
+    field = SemanticField.open(run_dir, cfg, runtime)
     cameras = field.select_views(views)
-    folded = field.folded([text])
-    out_dir = field.run.root / "query" / query_slug(text)
-    summary: dict[str, Any] = {
-        "query": text, "encoder": field.encoder.name, "temperature": cfg.temperature,
-        "foreground_threshold": cfg.foreground_threshold, "canonical_phrases": list(cfg.canonical_phrases), "views": {},
-    }
-    bar = tqdm(cameras, desc=f"query {text!r}", unit="view", disable=len(cameras) < 2)
-    for camera in bar:
-        rel = field.relevancy_maps(camera, folded)[0].cpu().numpy().astype(np.float32)
-        peak = localize(rel)
-        mask = segment(rel, cfg.foreground_threshold)
-        stem = Path(camera.name).stem
-        _write_npy(out_dir / f"{stem}_relevancy.npy", rel)
-        _write_png(out_dir / f"{stem}_relevancy.png", heatmap(rel))
-        _write_png(out_dir / f"{stem}_mask.png", (mask * 255).astype(np.uint8))
-        _write_png(out_dir / f"{stem}_overlay.png", overlay(load_image(camera), rel, peak))
-        summary["views"][camera.name] = {
-            "peak_pixel_xy": [peak[1], peak[0]], "peak_relevancy": round(float(rel[peak]), 4),
-            "mask_fraction": round(float(mask.mean()), 4),
+    threshold = cfg.query.relevancy_threshold
+    summaries = []
+    for text in texts:
+        folded = field.folded([text])
+        out_dir = field.run.query_dir(text)
+        summary: dict[str, Any] = {
+            "query": text, "encoder": field.encoder.name, "temperature": cfg.decoding.temperature,
+            "relevancy_threshold": threshold, "canonical_phrases": list(cfg.decoding.canonical_phrases), "views": {},
         }
-        bar.set_postfix(view=camera.name, peak=f"{rel[peak]:.3f}")
-    per_gaussian = field.gaussian_relevancy(folded)[0]
-    best = int(per_gaussian.argmax())
-    summary["gaussian"] = {
-        "position": [round(float(v), 5) for v in localize_3d(per_gaussian, field.means())],
-        "relevancy": round(float(per_gaussian[best]), 4),
-        "selected": int(segment(per_gaussian, cfg.foreground_threshold).sum()),
-        "total": len(field.gaussians),
-    }
-    write_json(out_dir / "query.json", summary)
-    for name, entry in summary["views"].items():
-        x, y = entry["peak_pixel_xy"]
-        print(f"{name}: most relevant pixel (x={x}, y={y}) r={entry['peak_relevancy']:.3f}; "
-              f"{100 * entry['mask_fraction']:.1f}% of pixels above f_fg={cfg.foreground_threshold}")
-    g = summary["gaussian"]
-    print(f"3D: most relevant Gaussian at {tuple(g['position'])} r={g['relevancy']:.3f}; "
-          f"{g['selected']} of {g['total']} Gaussians above f_fg")
-    print(f"wrote {out_dir}")
-    return summary
+        bar = tqdm(cameras, desc=f"query {text!r}", unit="view", disable=len(cameras) < 2 or not verbose)
+        for camera in bar:
+            rel = field.relevancy_maps(camera, folded)[0].cpu().numpy().astype(np.float32)
+            peak = localize(rel)
+            mask = segment(rel, threshold)
+            stem = Path(camera.name).stem
+            _write_npy(out_dir / f"{stem}_relevancy.npy", rel)
+            _write_png(out_dir / f"{stem}_relevancy.png", heatmap(rel))
+            _write_png(out_dir / f"{stem}_mask.png", (mask * 255).astype(np.uint8))
+            _write_png(out_dir / f"{stem}_overlay.png", overlay(load_image(camera), rel, peak))
+            summary["views"][camera.name] = {
+                "peak_pixel_xy": [peak[1], peak[0]], "peak_relevancy": round(float(rel[peak]), 4),
+                "mask_fraction": round(float(mask.mean()), 4),
+            }
+            bar.set_postfix(view=camera.name, peak=f"{rel[peak]:.3f}")
+        per_gaussian = field.gaussian_relevancy(folded)[0]
+        best = int(per_gaussian.argmax())
+        summary["gaussian"] = {
+            "position": [round(float(v), 5) for v in localize_3d(per_gaussian, field.means())],
+            "relevancy": round(float(per_gaussian[best]), 4),
+            "selected": int(segment(per_gaussian, threshold).sum()),
+            "total": len(field.gaussians),
+        }
+        write_json(out_dir / "query.json", summary)
+        summaries.append(summary)
+        if verbose:
+            for name, entry in summary["views"].items():
+                x, y = entry["peak_pixel_xy"]
+                print(f"{name}: most relevant pixel (x={x}, y={y}) r={entry['peak_relevancy']:.3f}; "
+                      f"{100 * entry['mask_fraction']:.1f}% of pixels above the relevancy threshold {threshold}")
+            g = summary["gaussian"]
+            print(f"3D: most relevant Gaussian at {tuple(g['position'])} r={g['relevancy']:.3f}; "
+                  f"{g['selected']} of {g['total']} Gaussians above {threshold}")
+            print(f"wrote {out_dir}")
+    return summaries
 
 
-def export_query(run_dir: Path, text: str, out: Path, cfg: QueryConfig, text_cfg: TextEncoderConfig) -> int:
-    """Save the Gaussians whose relevancy exceeds f_fg as a standard 3DGS PLY; returns how many."""
+def export_query(run_dir: Path, texts: Sequence[str], out: Path, cfg: PipelineConfig, runtime: Runtime) -> int:
+    """Save the Gaussians whose relevancy to any of the queries exceeds the threshold as a standard 3DGS PLY;
+    returns how many."""
     from sadgs.gaussians.ply import save_ply
 
-    text = _check_text(text)
+    texts = [check_query(t) for t in texts]
+    if not texts:
+        raise SadgsError("no query: give one with --queries \"red apple\"")
     if Path(out).suffix.lower() != ".ply":
         raise SadgsError(f"{out}: the export is a PLY file (give a path ending in .ply)")
-    field = SemanticField.open(run_dir, cfg, text_cfg)
-    per_gaussian = field.gaussian_relevancy(field.folded([text]))[0]
-    selected = segment(per_gaussian, cfg.foreground_threshold)
+    threshold = cfg.query.relevancy_threshold
+    field = SemanticField.open(run_dir, cfg, runtime)
+    per_gaussian = field.gaussian_relevancy(field.folded(texts))
+    selected = segment(per_gaussian, threshold).any(dim=0)
     count = int(selected.sum())
     if count == 0:
         raise SadgsError(
-            f"no Gaussian has relevancy above f_fg={cfg.foreground_threshold} for {text!r} (highest: "
-            f"{float(per_gaussian.max()):.3f}); lower --query.foreground-threshold or rephrase the query"
+            f"no Gaussian has relevancy above {threshold} for {', '.join(map(repr, texts))} (highest: "
+            f"{float(per_gaussian.max()):.3f}); lower --query.relevancy-threshold or rephrase the query"
         )
+    for text, row in zip(texts, per_gaussian):
+        print(f"{text!r}: {int(segment(row, threshold).sum())} Gaussians above {threshold}")
     chosen = field.gaussians.subset(selected.to(field.gaussians.means.device))
     save_ply(out, dataclasses.replace(chosen, features=None).to("cpu"))
-    print(f"wrote {count} of {len(field.gaussians)} Gaussians for {text!r} to {out}")
+    print(f"wrote {count} of {len(field.gaussians)} Gaussians to {out}")
     return count

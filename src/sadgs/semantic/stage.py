@@ -26,11 +26,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from sadgs.config import PipelineConfig, SemanticConfig, from_dict, to_dict
+from sadgs.config import PipelineConfig, SemanticConfig, differences, from_dict, to_dict
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import atomic_path, write_json, write_text
 from sadgs.priors.anchors import unit_vector
-from sadgs.runs import RunFolder
+from sadgs.runs import RunFolder, text_cache_dir
+from sadgs.runtime import Runtime, start_runtime
 from sadgs.scene.types import Camera
 from sadgs.semantic.gsfl import AnchorEMA, GSFLSchedule, depth_gradient_magnitude, gsfl_step
 from sadgs.semantic.head import ProjectionHead, save_head
@@ -66,16 +67,10 @@ def background_target(encoder, phrases: list[str]) -> np.ndarray:
     return unit_vector(encoder.encode(list(phrases)).mean(axis=0))
 
 
-def pick_device(backend: str) -> torch.device:
-    if backend in ("auto", "gsplat") and torch.cuda.is_available():
-        return torch.device("cuda")
-    return torch.device("cpu")
-
-
 class SemanticTrainer:
     """Loads a run's geometry and priors and trains (or resumes) its semantic field."""
 
-    def __init__(self, run: RunFolder, cfg: PipelineConfig) -> None:
+    def __init__(self, run: RunFolder, cfg: PipelineConfig, runtime: Runtime) -> None:
         from sadgs.gaussians.ply import load_ply
         from sadgs.priors.anchors import load_anchors
         from sadgs.render import camera_tensors
@@ -87,7 +82,8 @@ class SemanticTrainer:
         run.require_complete("geometry", f"run `sadgs geometry DATA --out {run.root}` first")
         run.require_complete("priors", f"run `sadgs priors {run.root}` first")
         priors = run.root / "priors"
-        self.device = pick_device(self.scfg.backend)
+        self.runtime = runtime
+        self.device = runtime.device
         self.scene = load_scene(run.data_path(), cfg.data)
         train = self.scene.train_cameras
         if not train:
@@ -154,10 +150,9 @@ class SemanticTrainer:
 
     def _encoder(self):
         from sadgs.priors.text_encoders import get_text_encoder
-        from sadgs.query.field import text_cache_dir
 
         encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
-        encoder = get_text_encoder(encoder_cfg, text_cache_dir(self.run.root))
+        encoder = get_text_encoder(encoder_cfg, text_cache_dir(self.run.root), self.device)
         if encoder.dim != self.anchor_dim:
             raise SadgsError(f"anchors are {self.anchor_dim}-d but encoder {encoder.name!r} gives {encoder.dim}-d vectors")
         return encoder
@@ -186,7 +181,7 @@ class SemanticTrainer:
             camera.width,
             camera.height,
             backgrounds=torch.zeros(1, features.shape[1], device=self.device),
-            backend=self.scfg.backend,
+            backend=self.runtime.backend,
         )
         rendered = out.colors[0].reshape(-1, features.shape[1])
         depth = torch.nan_to_num(out.depth[0, ..., 0].detach(), nan=0.0, posinf=0.0, neginf=0.0)
@@ -351,6 +346,7 @@ class SemanticTrainer:
                 metrics["gsfl_truth"] = report.total().as_dict()
         write_json(out_dir / "metrics.json", metrics)
         outputs.append(out_dir / "metrics.json")
+        metrics.update(device=str(self.device), backend=self.runtime.backend)
         metrics["outputs"] = outputs
         return metrics
 
@@ -443,24 +439,10 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return data
 
 
-def _differences(a: Any, b: Any, prefix: str = "semantic") -> list[str]:
-    """Dotted names of the fields where two (nested) configs differ."""
-    out: list[str] = []
-
-    def walk(x: dict, y: dict, path: str) -> None:
-        for key, value in x.items():
-            if isinstance(value, dict):
-                walk(value, y.get(key, {}), f"{path}.{key}")
-            elif value != y.get(key):
-                out.append(f"{path}.{key}")
-
-    walk(to_dict(a), to_dict(b), prefix)
-    return out
-
-
 def run_semantic(
     run_dir: Path,
     semantic: SemanticConfig,
+    runtime: Runtime | None = None,
     *,
     resume: bool = False,
     on_step: Callable[[int], None] | None = None,
@@ -469,7 +451,8 @@ def run_semantic(
     """`sadgs semantic RUN`: train the run's semantic field and record the stage.
 
     `resume=True` continues from `RUN/semantic/checkpoint.pt` with the settings stored in it (differing
-    command-line settings are named and ignored), as the geometry stage does.
+    command-line settings are named and ignored), as the geometry stage does. Without `runtime`, the run's
+    recorded runtime section is resolved.
     """
     if semantic.iterations <= 0:
         raise SadgsError(f"--semantic.iterations must be positive, got {semantic.iterations}")
@@ -481,16 +464,17 @@ def run_semantic(
     if resume:
         checkpoint = read_checkpoint(checkpoint_path)
         saved = from_dict(SemanticConfig, checkpoint["semantic"])
-        ignored = _differences(semantic, saved)
+        ignored = differences(semantic, saved, "semantic")
         if ignored:
-            print(f"resuming with the checkpoint's settings; ignoring the command line's {', '.join(ignored)}")
+            print(f"resuming with the checkpoint's settings (command line → checkpoint): {', '.join(ignored)}")
         semantic = saved
     elif checkpoint_path.exists() and run.stage_status("semantic") in ("running", "interrupted"):
         raise input_error(
             checkpoint_path, "an unfinished semantic run is here", "pass --resume to continue it, or delete RUN/semantic to start over"
         )
     cfg = dataclasses.replace(run.load_config(), semantic=semantic)
-    trainer = SemanticTrainer(run, cfg)
+    runtime = runtime or start_runtime(cfg.runtime)
+    trainer = SemanticTrainer(run, cfg, runtime)
     with run.stage("semantic") as record:
         run.save_config(cfg)
         metrics = trainer.train(checkpoint, on_step=on_step, progress=progress)
