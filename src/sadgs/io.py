@@ -21,6 +21,10 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.filename is None:  # a failed write() names no file: name the output it was for
+            exc.filename = str(path)
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
