@@ -15,8 +15,7 @@ from sadgs.cli import main
 from sadgs.config import preset
 from sadgs.gaussians.model import Gaussians
 from sadgs.gaussians.ply import load_ply, save_ply
-from sadgs.query.commands import query_slug
-from sadgs.runs import RunFolder
+from sadgs.runs import RunFolder, query_slug
 from sadgs.semantic.head import ProjectionHead, save_head
 
 W, H, FOCAL = 32, 24, 30.0
@@ -75,7 +74,7 @@ def _head(apple: np.ndarray, chair: np.ndarray) -> ProjectionHead:
 def run_dir(tmp_path: Path, minilm_encoder) -> Path:
     scene = _scene(tmp_path / "scene")
     run = RunFolder(tmp_path / "run")
-    run.save_config(preset("demo"))
+    run.save_config(preset("paper"))  # T = 0.1, relevancy threshold 0.5: the thresholds below assume them
     run.set_data(scene)
     apple, chair = minilm_encoder.encode(["red apple", "wooden chair"])
     g, _ = _gaussians()
@@ -102,7 +101,7 @@ def _pixel(point: np.ndarray, shift: float = 0.0) -> tuple[int, int]:
 
 
 def test_query_writes_maps_and_localizes(run_dir: Path, capsys) -> None:
-    code, out, err = _cli(capsys, "query", run_dir, "red apple", "--query.device", "cpu")
+    code, out, err = _cli(capsys, "query", run_dir, "--queries", "red apple", "--runtime.device", "cpu")
     assert code == 0, err
     folder = run_dir / "query" / query_slug("red apple")
     assert folder.name == "red_apple"
@@ -127,7 +126,7 @@ def test_query_writes_maps_and_localizes(run_dir: Path, capsys) -> None:
 
 
 def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> None:
-    code, _, err = _cli(capsys, "query", run_dir, "wooden chair", "--views", "001.png", "002", "--query.device", "cpu")
+    code, _, err = _cli(capsys, "query", run_dir, "--queries", "wooden chair", "--views", "001.png", "002", "--runtime.device", "cpu")
     assert code == 0, err
     folder = run_dir / "query" / "wooden_chair"
     rel = np.load(folder / "002_relevancy.npy")
@@ -135,32 +134,59 @@ def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> 
     assert rel[_pixel(RIGHT, -0.04)] > 0.9
 
     out_ply = tmp_path / "apple.ply"
-    code, out, err = _cli(capsys, "export", run_dir, "--query", "red apple", "--out", out_ply, "--query.device", "cpu")
+    code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "--out", out_ply, "--runtime.device", "cpu")
     assert code == 0, err
     exported = load_ply(out_ply)
     assert len(exported) == 20 and exported.features is None
     np.testing.assert_allclose(exported.means.mean(0).numpy(), LEFT, atol=0.05)
     assert "wrote 20 of 45 Gaussians" in out
 
+    both = tmp_path / "both.ply"
+    code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "wooden chair", "--out", both)
+    assert code == 0, err
+    assert len(load_ply(both)) == 40 and "wrote 40 of 45 Gaussians" in out  # the union of the two selections
+
 
 @pytest.mark.parametrize(
     "args, message",
     [
-        (("query", "{run}", "  "), "empty query"),
-        (("export", "{run}", "--query", "", "--out", "{tmp}/x.ply"), "empty query"),
-        (("query", "{run}", "red apple", "--views", "nope.png"), "unknown view 'nope.png'"),
-        (("query", "{tmp}/missing", "red apple"), "run folder not found"),
-        (("query", "{tmp}", "red apple"), "no complete semantic stage"),
-        (("export", "{run}", "--query", "red apple", "--out", "{tmp}/x.txt"), "path ending in .ply"),
-        (("query", "{run}", "red apple", "--query.temperature", "0"), "query.temperature=0.0: must be > 0"),
-        (("export", "{run}", "--query", "red apple", "--out", "{tmp}/x.ply", "--query.canonical-phrases"),
-         "query.canonical_phrases is empty"),
-        (("export", "{run}", "--query", "red apple", "--out", "{tmp}/x.ply", "--query.foreground-threshold", "1.0"),
-         "no Gaussian has relevancy above f_fg=1.0"),
+        (("query", "{run}", "--queries", "  "), "empty query"),
+        (("export", "{run}", "--queries", "", "--out", "{tmp}/x.ply"), "empty query"),
+        (("query", "{run}", "--queries", "red apple", "--views", "nope.png"), "unknown view 'nope.png'"),
+        (("query", "{tmp}/missing", "--queries", "red apple"), "not a run folder (no config.json)"),
+        (("query", "{tmp}", "--queries", "red apple"), "not a run folder (no config.json)"),
+        (("query", "{bare}", "--queries", "red apple"), "no semantic stage"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.txt"), "path ending in .ply"),
+        (("query", "{run}", "--queries", "red apple", "--decoding.temperature", "0"), "--decoding.temperature 0.0: must be > 0"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--decoding.canonical-phrases"),
+         "--decoding.canonical-phrases is empty"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.relevancy-threshold", "1.0"),
+         "no Gaussian has relevancy above 1.0"),
     ],
 )
 def test_bad_input(run_dir: Path, tmp_path: Path, capsys, args, message: str) -> None:
-    filled = [a.format(run=run_dir, tmp=tmp_path) for a in args] + ["--query.device", "cpu"]
+    bare = RunFolder(tmp_path / "bare")
+    bare.save_config(preset("paper"))
+    filled = [a.format(run=run_dir, tmp=tmp_path, bare=bare.root) for a in args] + ["--runtime.device", "cpu"]
     code, _, err = _cli(capsys, *filled)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_query_decodes_with_the_runs_recorded_settings_and_records_overrides(run_dir: Path, capsys) -> None:
+    run = RunFolder(run_dir)
+    run.save_config(preset("demo"))  # T = 1, relevancy threshold 0.6
+    code, out, err = _cli(capsys, "query", run_dir, "--queries", "red apple", "plate")
+    assert code == 0, err
+    for text in ("red apple", "plate"):
+        summary = json.loads((run.query_dir(text) / "query.json").read_text())
+        assert summary["temperature"] == 1.0 and summary["relevancy_threshold"] == 0.6
+    assert "overriding" not in out and "overrides" not in run.manifest()
+
+    code, out, err = _cli(capsys, "query", run_dir, "--queries", "red apple", "--decoding.temperature", "0.1")
+    assert code == 0, err
+    assert "overriding" in out and "decoding.temperature 1.0 → 0.1" in out
+    assert run.manifest()["overrides"][-1]["command"] == "query"
+    assert run.manifest()["overrides"][-1]["changes"] == ["decoding.temperature 1.0 → 0.1"]
+    assert json.loads((run.query_dir("red apple") / "query.json").read_text())["temperature"] == 0.1
+    assert run.load_config().decoding.temperature == 1.0  # an override is not written back into config.json
