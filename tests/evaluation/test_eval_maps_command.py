@@ -81,7 +81,8 @@ def test_eval_maps_bad_input(lerf, capsys, tmp_path):
     code, _, err = run_cli(capsys, "--protocol", "lerf-ovs", "--maps", maps, "--labels", labels)
     assert code == 2 and "bowl.npy: not a readable .npy array" in err
     code, _, err = run_cli(capsys, "--protocol", "lerf", "--maps", maps, "--labels", labels)
-    assert code == 2 and "unknown protocol 'lerf' (choose one of: lerf-ovs, lerf-ovs-v2, mip360-gags, 3d-ovs, 3d-ovs-v2)" in err
+    # --protocol is a choice: the parser names the valid ones
+    assert code == 2 and "invalid choice 'lerf'" in err and all(p in err for p in ("'lerf-ovs-v2'", "'mip360-gags'", "'3d-ovs'"))
     code, _, err = run_cli(capsys, "--protocol", "lerf-ovs", "--maps", tmp_path / "none", "--labels", labels)
     assert code == 2 and "maps folder not found" in err
     code, _, err = run_cli(capsys, "--protocol", "lerf-ovs", "--maps", maps, "--labels", tmp_path / "none")

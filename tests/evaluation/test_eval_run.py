@@ -10,9 +10,13 @@ import numpy as np
 import pytest
 from pipeline_eval_run import CAMERA_X, make_semantic_run, write_labels
 
-from sadgs.config import QueryConfig, SweepConfig
+import dataclasses
+
+from sadgs.config import SweepConfig, demo_preset
 from sadgs.errors import SadgsError
 from sadgs.evaluation.run_eval import camera_at_size, evaluate_run
+from sadgs.pipeline.report import write_run_report
+from sadgs.runs import RunFolder
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +37,8 @@ def test_eval_scores_the_known_field_and_writes_json_and_report(semantic_run):
         assert scores["localization_accuracy"] == 1.0, name
     saved = json.loads((semantic_run / "eval" / "lerf-ovs.json").read_text())
     assert saved["summary"]["miou"] == pytest.approx(summary["summary"]["miou"])
+    assert not (semantic_run / "report.md").exists()  # the report is the CLI's and the pipeline's to write
+    write_run_report(RunFolder(semantic_run))
     report = (semantic_run / "report.md").read_text()
     assert "| lerf-ovs | 4 | 8 |" in report
     numbers = json.loads((semantic_run / "report.json").read_text())
@@ -71,25 +77,35 @@ def test_frames_test_keeps_only_held_out_views(semantic_run):
         evaluate_run(semantic_run, "lerf-ovs", only_test, frames="train", progress=False)
 
 
-def test_sweep_grid_shape_figure_and_that_f_fg_matters(semantic_run):
-    sweep = SweepConfig(temperatures=(0.05, 0.1, 0.5), foreground_thresholds=(0.2, 0.4, 0.6, 0.99))
+def test_sweep_grid_shape_figure_and_that_the_mask_threshold_matters(semantic_run):
+    sweep = SweepConfig(temperatures=(0.05, 0.1, 1.0), mask_thresholds=(0.2, 0.4, 0.6, 0.99))
     summary = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", sweep=sweep, progress=False)
     grid = json.loads((semantic_run / "eval" / "lerf-ovs_sweep.json").read_text())
     assert np.asarray(grid["miou"]).shape == (3, 4)
     assert len(grid["localization_accuracy"]) == 3
     assert (semantic_run / "eval" / "lerf-ovs_sweep.png").stat().st_size > 1000
-    # at the protocol's own threshold and temperature the sweep reproduces the plain score
-    assert grid["miou"][1][1] == pytest.approx(summary["summary"]["miou"])
+    assert grid["mask_thresholds"] == [0.2, 0.4, 0.6, 0.99] and set(grid["best"]) == {"temperature", "mask_threshold", "miou"}
+    # at the protocol's own threshold and the run's temperature (the demo preset's T = 1, the grid's last) the
+    # sweep reproduces the plain score
+    assert summary["temperature"] == 1.0
+    assert grid["miou"][2][1] == pytest.approx(summary["summary"]["miou"])
     # a threshold of 0.99 keeps almost nothing of the squares: the grid is not constant
-    assert grid["miou"][1][3] < grid["miou"][1][1]
+    assert grid["miou"][2][3] < grid["miou"][2][1]
     assert grid["best"]["miou"] == pytest.approx(np.max(grid["miou"]))
+    write_run_report(RunFolder(semantic_run))
     assert "lerf-ovs_sweep.png" in (semantic_run / "report.md").read_text()
 
 
-def test_temperature_comes_from_the_query_config(semantic_run):
-    hot = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", query=QueryConfig(temperature=0.5),
-                       progress=False)
+def test_temperature_comes_from_the_runs_config_unless_one_is_given(semantic_run):
+    recorded = RunFolder(semantic_run).load_config()
+    assert recorded.decoding.temperature == demo_preset().decoding.temperature == 1.0
+    plain = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", progress=False)
+    assert plain["temperature"] == 1.0
+    assert plain["canonical_phrases"] == list(recorded.decoding.canonical_phrases)
+    cfg = dataclasses.replace(recorded, decoding=dataclasses.replace(recorded.decoding, temperature=0.5))
+    hot = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", cfg=cfg, progress=False)
     assert hot["temperature"] == 0.5
+    assert RunFolder(semantic_run).manifest()["stages"]["eval-lerf-ovs"]["metrics"]["temperature"] == 0.5
 
 
 def test_bad_inputs_are_one_line_errors(semantic_run, tmp_path, minilm_encoder):
@@ -101,7 +117,7 @@ def test_bad_inputs_are_one_line_errors(semantic_run, tmp_path, minilm_encoder):
     with pytest.raises(SadgsError, match="closed-set"):
         evaluate_run(semantic_run, "3d-ovs", labels, sweep=SweepConfig(), progress=False)
     untrained = make_semantic_run(tmp_path / "untrained", minilm_encoder, semantic=False)
-    with pytest.raises(SadgsError, match="no complete semantic stage"):
+    with pytest.raises(SadgsError, match="no semantic stage"):
         evaluate_run(untrained, "lerf-ovs", labels, progress=False)
     assert not (untrained / "eval").exists()
     other_scene = tmp_path / "labels_other"
@@ -124,3 +140,4 @@ def test_eval_cli_exit_code_and_message(semantic_run, capsys):
         main(["eval", str(semantic_run), "--labels", str(semantic_run.parent / "labels"), "--frames", "test"])
     assert exit_info.value.code == 0
     assert "| lerf-ovs | 1 | 2 |" in capsys.readouterr().out
+    assert "| lerf-ovs | 1 | 2 |" in (semantic_run / "report.md").read_text()  # the CLI rebuilds the run's report
