@@ -10,7 +10,8 @@ that other methods' multi-level maps are scored as their own papers score them.
   clip(2x − 1, 0, 1) > 0.4, `smooth()` 7×7 majority filter, IoU with the polygon mask; level = argmax max(v);
   mean over (frame, query) pairs.
 - `lerf-ovs-v2` (LangSplatV2 `eval_lerf.py`): the same with a 29×29 average pool (padding not counted) in
-  place of the box filter and `AvgPool(7) > 0.5` in place of `smooth()`.
+  place of the box filter and `AvgPool(7) > 0.5` in place of `smooth()`; the pool is torch's float32
+  `avg_pool2d`, so masks and tied maxima come out as in LangSplatV2's own float32 run.
 - `mip360-gags` (GAGS `evaluate_iou_loc.py`): `lerf-ovs` on a single level.
 - `3d-ovs` (3D-OVS `renderer.py::evaluation_segmentation_test`): closed set; each pixel takes the class
   (alphabetical order) with the highest score, per-class IoU as sklearn `jaccard_score(average=None)` (0 when
@@ -226,7 +227,7 @@ def segmentation_masks(protocol: Protocol, levels: np.ndarray, filtered: np.ndar
     for i, rel in enumerate(levels):
         v = np.float32(0.5) * (filtered[i] + rel)
         o = v - v.min()
-        o = o / (o.max() + 1e-9)
+        o = o / (o.max() + np.float32(1e-9))  # float32, as torch adds the 1e-9 (NumPy 1.x would promote)
         o = np.clip(o * 2.0 - 1.0, 0, 1)
         blended[i] = v
         masks[i] = smooth(o > protocol.threshold)
