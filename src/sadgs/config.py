@@ -113,13 +113,8 @@ class AnchorConfig:
     """Consensus anchors (paper §SAD)."""
 
     tau: float = 0.70
-    """Keep a description when cos(z, mean) > tau. Measured for the default encoder (MiniLM) with
-    `benchmarks/anchor_tau.py` (8 objects × 40 draws of 10 descriptions, 20% outliers): paraphrases sit at
-    0.76-0.95 from their mean (5th-95th percentile), a neighbour's name at 0.32-0.59 and a background word
-    at 0.31-0.50. At 0.70, 98% of paraphrases are kept and 99.7% of neighbours / 100% of background words
-    dropped; 0.80 drops 13% of good paraphrases for no extra outlier rejection. The paper does not publish
-    its value. CLIP text space is typically more compressed (unrelated phrases sit closer; not measured
-    here, no CLIP weights offline): rerun the benchmark with `--encoder openclip:...` before using CLIP."""
+    """Keep a description when cos(z, mean) > tau. Set for the default encoder (MiniLM) with
+    `benchmarks/anchor_tau.py` (see the README's "Where the defaults come from"); rerun it for another encoder."""
     similarity_mark: float = 0.70
     """Anchor pairs above this cosine are marked in the ambiguity figure (the paper's 0.70)."""
 
@@ -162,20 +157,10 @@ class SemanticConfig:
     init_feature_std: float = 0.1
     """f_i start as N(0, std²): small and random, so φ starts near its bias and views are not all equal."""
     background_weight: float = 0.0
-    """Weight of a background term added to L_sad (0, the `paper` default, = the paper's loss exactly; the
-    `demo` preset uses 1). The paper supervises only the foreground Ω, which leaves the features of the
-    table, walls and sky untrained, so a text query lights them up (on the demo scene 80% of the table passed
-    relevancy > 0.5 for "red mug"). The term applies the same L2 + ½(1−cos) distance, over the tracker's
-    background pixels (id 0), to the normalised mean embedding of `background_phrases`."""
+    """Weight of a term that pulls the tracker's background pixels (id 0) to `background_phrases` with the same
+    distance as L_sad; 0 is the paper's loss exactly (foreground only)."""
     background_phrases: Tuple[str, ...] = ("background",)
-    """What the background term pulls the tracker's background to. The protocols min-max normalise each
-    relevancy map, so the background (its lowest value) sets the scale against which a neighbouring object
-    is compared. The canonical phrases' mean (the previous target) loses every pairwise softmax by the widest
-    margin, which pushes that floor so far down that a similar object (the blue mug for "red mug", the apples
-    for "orange") lands above the protocols' 0.7 cut. The word "background" keeps the background below every
-    object query yet closer to them: with each labelled pixel carrying its object's anchor exactly
-    (`benchmarks/anchor_oracle.py`: demo scene, MiniLM, T = 1, the training views), LERF-OVS mIoU is 80.1%
-    against 74.5% for the canonical mean ("the floor" 80.0%, "a wall" 79.6%, "a wooden table" 79.2%)."""
+    """What the background term pulls the background to: the normalised mean of these phrases' embeddings."""
     background_samples: int = 4096
     """Background pixels drawn (uniformly, with replacement) per iteration for that term: an unbiased mean
     at a fixed cost, instead of running φ on the whole background."""
@@ -331,12 +316,9 @@ def paper_preset() -> PipelineConfig:
 
 
 def demo_preset() -> PipelineConfig:
-    """Small and fast, for the embedded 160×120 demo scene on a laptop CPU."""
+    """Small, fast and deterministic, for the embedded 160×120 demo scene on a laptop CPU. Where each value
+    comes from: the README's "Where the defaults come from"."""
     cfg = PipelineConfig(preset="demo", runtime=RuntimeConfig(deterministic=True))
-    # Geometry, tuned on `sadgs synth` (160x120, 60 views): 800 iterations with densification from 100 to 500
-    # and at most 10k Gaussians reach ~29 dB test PSNR in ~60 s of single-core CPU time (cpu backend); the
-    # old 1500 iterations / uncapped growth (29k Gaussians) gave 32 dB for 2.5x the time. No opacity reset:
-    # a run this short has no time to recover from one.
     cfg.geometry = dataclasses.replace(
         cfg.geometry,
         iterations=800,
@@ -352,9 +334,6 @@ def demo_preset() -> PipelineConfig:
             max_gaussians=10_000,
         ),
     )
-    # 600 one-view iterations (~12 epochs of the 52 training views; ~110 ms each with the cpu backend at
-    # 160×120 on 2 cores, estimated from single-thread CPU time) fit the ~90 s budget; the loss has levelled
-    # off by then. The GSFL schedule scales by fraction; Δ_anc = 15 keeps the paper's 40 updates per run.
     cfg.semantic = dataclasses.replace(
         cfg.semantic,
         iterations=600,
@@ -363,13 +342,6 @@ def demo_preset() -> PipelineConfig:
         gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15),
         background_weight=1.0,
     )
-    # T = 0.1 is calibrated for CLIP, whose text embeddings all lie within cos ~0.7-0.9 of each other, so
-    # query-vs-canonical margins are ~0.1. MiniLM's space is wider (canonical phrases at cos ~0.3 from object
-    # names), so at T = 0.1 every object saturates the pairwise softmax. `sadgs eval --sweep --frames train`
-    # on the noise-off demo scene (LERF-OVS, threshold 0.4): mIoU 64.9% at T = 0.1, 69.3% at 0.2, 75.6% at
-    # 0.5, 76.4% at 1 and 76.6% at 2, so T = 1, where the curve has levelled off.
-    # At T = 1 relevancies span ~0.45-0.65, so the 3D selection threshold moves with it. Mean IoU of the raw
-    # mask `relevancy > f_fg` over the same training views peaks at 0.72 for f_fg = 0.55 and is 0.71 at 0.6.
     cfg.decoding = dataclasses.replace(cfg.decoding, temperature=1.0)
     cfg.query = dataclasses.replace(cfg.query, relevancy_threshold=0.6)
     return cfg
