@@ -10,13 +10,17 @@ import pytest
 import torch
 from semantic_tiny_run import H, W, make_tiny_run
 
-from sadgs.config import demo_preset
+from sadgs.config import RuntimeConfig, demo_preset
 from sadgs.errors import SadgsError
 from sadgs.priors.formats import write_track_mask
 from sadgs.runs import RunFolder
+from sadgs.runtime import resolve_runtime
 from sadgs.semantic.head import load_head
 from sadgs.semantic.stage import run_semantic
 from sadgs.semantic.supervision import SadgsWarning
+
+TORCH = resolve_runtime(RuntimeConfig(device="cpu", backend="torch"))
+"""The pure-PyTorch reference rasterizer on the CPU, for every stage run of these tests."""
 
 
 def tiny_config(iterations=60, **gsfl):
@@ -25,18 +29,18 @@ def tiny_config(iterations=60, **gsfl):
         cfg,
         iterations=iterations,
         checkpoint_every=25,
-        backend="torch",
         gsfl=dataclasses.replace(cfg.gsfl, anchor_every=10, **gsfl),
     )
 
 
 def test_stage_trains_and_writes_every_output(tiny_run):
-    metrics = run_semantic(tiny_run, tiny_config(), progress=False)
+    metrics = run_semantic(tiny_run, tiny_config(), TORCH, progress=False)
     out = tiny_run / "semantic"
     for name in ("point_cloud.ply", "head.safetensors", "head.json", "loss.csv", "loss.png", "gsfl.csv", "gsfl.png",
                  "metrics.json", "gsfl_truth.json", "gsfl_truth.csv", "checkpoint.pt"):
         assert (out / name).is_file(), name
     assert RunFolder(tiny_run).is_complete("semantic")
+    assert metrics["backend"] == "torch" and metrics["device"] == "cpu"
     assert metrics["loss_last_tenth"] < 0.7 * metrics["loss_first_tenth"]
     head, encoder = load_head(out)
     assert encoder == "minilm" and head.out_dim == 384
@@ -59,7 +63,7 @@ def test_stage_trains_and_writes_every_output(tiny_run):
 def test_gsfl_fixes_an_identity_error_that_the_other_views_contradict(tmp_path, minilm):
     camera_x = tuple(np.linspace(-0.2, 0.2, 8))
     run = make_tiny_run(tmp_path, minilm, camera_x=camera_x, wrong_views={3})
-    metrics = run_semantic(run, tiny_config(120), progress=False)
+    metrics = run_semantic(run, tiny_config(120), TORCH, progress=False)
     truth = json.loads((run / "semantic" / "gsfl_truth.json").read_text())
     wrong_frame = truth["frames"]["frame_03.png"]
     assert wrong_frame["wrong"] > 0 and wrong_frame["fixed"] > 0.75 * wrong_frame["wrong"]
@@ -69,18 +73,18 @@ def test_gsfl_fixes_an_identity_error_that_the_other_views_contradict(tmp_path, 
 
 def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
     reference_run = make_tiny_run(tmp_path / "reference", minilm)
-    run_semantic(reference_run, tiny_config(40), progress=False)
+    run_semantic(reference_run, tiny_config(40), TORCH, progress=False)
 
     def stop_at_17(step):
         if step == 17:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run_semantic(tiny_run, tiny_config(40), on_step=stop_at_17, progress=False)
+        run_semantic(tiny_run, tiny_config(40), TORCH, on_step=stop_at_17, progress=False)
     assert RunFolder(tiny_run).stage_status("semantic") == "interrupted"
     with pytest.raises(SadgsError, match="pass --resume"):
-        run_semantic(tiny_run, tiny_config(40), progress=False)
-    run_semantic(tiny_run, tiny_config(40), resume=True, progress=False)
+        run_semantic(tiny_run, tiny_config(40), TORCH, progress=False)
+    run_semantic(tiny_run, tiny_config(40), TORCH, resume=True, progress=False)
     assert (tiny_run / "semantic" / "loss.csv").read_text() == (reference_run / "semantic" / "loss.csv").read_text()
     from sadgs.gaussians.ply import load_ply
 
@@ -90,14 +94,14 @@ def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
 
 
 def test_gsfl_off_writes_no_gsfl_outputs(tiny_run):
-    metrics = run_semantic(tiny_run, tiny_config(20, enabled=False), progress=False)
+    metrics = run_semantic(tiny_run, tiny_config(20, enabled=False), TORCH, progress=False)
     assert not metrics["gsfl"]
     assert not (tiny_run / "semantic" / "gsfl.csv").exists()
 
 
 def test_per_view_baseline_trains_without_gsfl(tiny_run):
     cfg = dataclasses.replace(tiny_config(30), targets="per-view")
-    metrics = run_semantic(tiny_run, cfg, progress=False)
+    metrics = run_semantic(tiny_run, cfg, TORCH, progress=False)
     assert metrics["targets"] == "per-view" and not metrics["gsfl"]
     assert metrics["loss_last_tenth"] < metrics["loss_first_tenth"]
 
@@ -105,7 +109,7 @@ def test_per_view_baseline_trains_without_gsfl(tiny_run):
 def test_mask_id_without_anchor_is_background_and_anchor_without_pixels_is_ignored(tmp_path, minilm):
     run = make_tiny_run(tmp_path, minilm, extra_mask_id=77, extra_anchor=True)
     with pytest.warns(SadgsWarning) as record:
-        metrics = run_semantic(run, tiny_config(5), progress=False)
+        metrics = run_semantic(run, tiny_config(5), TORCH, progress=False)
     messages = " ".join(str(w.message) for w in record)
     assert "mask ids [77] have no anchor" in messages and "track ids [9] have no pixel" in messages
     assert metrics["unanchored_mask_ids"] == [77] and metrics["ignored_anchor_ids"] == [9]
@@ -116,17 +120,17 @@ def test_incomplete_geometry_or_priors_is_a_one_line_error(tiny_run):
     run = RunFolder(tiny_run)
     run.mark("priors", "interrupted")
     with pytest.raises(SadgsError, match="stage 'priors' is not complete"):
-        run_semantic(tiny_run, tiny_config(5), progress=False)
+        run_semantic(tiny_run, tiny_config(5), TORCH, progress=False)
     run.mark("geometry", "failed")
     with pytest.raises(SadgsError, match="stage 'geometry' is not complete"):
-        run_semantic(tiny_run, tiny_config(5), progress=False)
+        run_semantic(tiny_run, tiny_config(5), TORCH, progress=False)
     assert run.stage_status("semantic") is None
 
 
 def test_mask_of_the_wrong_size_fails_from_the_cli_with_one_line(tiny_run):
     write_track_mask(tiny_run / "priors" / "masks" / "frame_02.png", np.ones((H // 2, W), np.int64))
     result = subprocess.run(
-        [sys.executable, "-m", "sadgs", "semantic", str(tiny_run), "--preset", "demo", "--semantic.iterations", "3"],
+        [sys.executable, "-m", "sadgs", "semantic", str(tiny_run), "--semantic.iterations", "3"],
         capture_output=True,
         text=True,
     )
@@ -138,30 +142,30 @@ def test_mask_of_the_wrong_size_fails_from_the_cli_with_one_line(tiny_run):
 
 def test_resume_without_checkpoint_is_an_error(tiny_run):
     with pytest.raises(SadgsError, match="no checkpoint to resume from"):
-        run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
+        run_semantic(tiny_run, tiny_config(5), TORCH, resume=True, progress=False)
 
 
 def test_corrupt_checkpoint_is_a_one_line_error(tiny_run):
     (tiny_run / "semantic").mkdir()
     (tiny_run / "semantic" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SadgsError, match="checkpoint.pt: corrupt checkpoint"):
-        run_semantic(tiny_run, tiny_config(5), resume=True, progress=False)
+        run_semantic(tiny_run, tiny_config(5), TORCH, resume=True, progress=False)
 
 
 def test_background_term_makes_the_background_irrelevant_to_queries(tiny_run, minilm):
     """With the background term (pulled to "background"), the tracker's background loses to an object query."""
     import torch.nn.functional as F
 
+    from sadgs.config import DecodingConfig
     from sadgs.query.field import SemanticField
-    from sadgs.config import QueryConfig, TextEncoderConfig
     from sadgs.query.relevancy import relevancy
 
-    run_semantic(tiny_run, tiny_config(60), progress=False)
-    field = SemanticField.open(tiny_run, QueryConfig(backend="torch"), TextEncoderConfig())
+    run_semantic(tiny_run, tiny_config(60), TORCH, progress=False)
+    field = SemanticField.open(tiny_run, RunFolder(tiny_run).load_config(), TORCH)
     camera = next(c for c in field.cameras if c.name == "frame_01.png")
     with torch.no_grad():
         projected = F.normalize(field.head(field.render_features(camera)), dim=-1)
-    canonical = torch.from_numpy(minilm.encode(list(QueryConfig().canonical_phrases)))
+    canonical = torch.from_numpy(minilm.encode(list(DecodingConfig().canonical_phrases)))
     rel = relevancy(projected, torch.from_numpy(minilm.encode(["red mug"]))[0], canonical, 0.1)
     from sadgs.priors.formats import read_track_mask
 
@@ -176,5 +180,14 @@ def test_background_term_makes_the_background_irrelevant_to_queries(tiny_run, mi
 def test_background_term_without_phrases_is_a_one_line_error(tiny_run):
     cfg = dataclasses.replace(tiny_config(5), background_phrases=("  ",))
     with pytest.raises(SadgsError, match="semantic.background_phrases is empty"):
-        run_semantic(tiny_run, cfg, progress=False)
+        run_semantic(tiny_run, cfg, TORCH, progress=False)
     assert RunFolder(tiny_run).stage_status("semantic") is None
+
+
+def test_without_a_runtime_the_stage_follows_the_runs_recorded_one(tiny_run):
+    run = RunFolder(tiny_run)
+    recorded = run.load_config()
+    run.save_config(dataclasses.replace(recorded, runtime=RuntimeConfig(device="cpu", backend="torch")))
+    metrics = run_semantic(tiny_run, tiny_config(3), progress=False)
+    assert metrics["backend"] == "torch" and metrics["device"] == "cpu"
+    assert run.load_config().runtime.backend == "torch"
