@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -25,10 +27,13 @@ from sadgs.priors.formats import write_descriptions
 
 
 class FakeVLM:
-    """A chat-completions server whose answers are scripted per request (text, status code or a stall)."""
+    """A chat-completions server whose answers are scripted per request (text, status code, a stall, or a
+    Ctrl-C of the client's process);
+    GET /models lists `models` without taking a scripted answer."""
 
-    def __init__(self, script):
+    def __init__(self, script, models=("fake-vl",)):
         self.script = list(script)
+        self.models = list(models)
         self.requests = []
         server = self
 
@@ -40,6 +45,10 @@ class FakeVLM:
                 step = server.script.pop(0) if server.script else ("text", "spare answer")
                 kind, value = step
                 if kind == "stall":
+                    time.sleep(value)
+                    return
+                if kind == "interrupt":
+                    os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C, pressed while the client waits for this answer
                     time.sleep(value)
                     return
                 if kind == "status":
@@ -62,12 +71,20 @@ class FakeVLM:
 
             def do_GET(self):
                 server.requests.append((self.path, None, self.headers.get("Authorization")))
+                if self.path.endswith("/models"):
+                    listing = {"object": "list", "data": [{"id": m, "object": "model"} for m in server.models]}
+                    server.script.insert(0, ("json", listing))
                 self._answer(None)
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.httpd.daemon_threads = True
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    @property
+    def chat_requests(self) -> list:
+        """The chat-completions requests (a run's check first lists the models)."""
+        return [r for r in self.requests if r[0].endswith("/chat/completions")]
 
     def __enter__(self):
         self.thread.start()
@@ -213,7 +230,7 @@ def test_model_name_from_the_environment_or_the_server(monkeypatch):
     monkeypatch.setenv("SADGS_VLM_MODEL", "env-model")
     assert OpenAIDescriber("http://127.0.0.1:9", cfg).model == "env-model"
     monkeypatch.delenv("SADGS_VLM_MODEL")
-    with FakeVLM([("json", {"data": [{"id": "served-model"}]})]) as server:
+    with FakeVLM([], models=["served-model"]) as server:
         assert OpenAIDescriber(server.url, cfg).model == "served-model"
         assert server.requests[0][0] == "/v1/models"
 

@@ -96,7 +96,7 @@ def test_mask_spec_parsing():
     assert spec.config == "configs/sam2.1/sam2.1_hiera_l.yaml"
     assert parse_mask_spec("import-gg:/d").imported
     with pytest.raises(SadgsError, match="expected sam2"):
-        parse_mask_spec("sam2")
+        parse_mask_spec("sam3:/x.pt")
     assert sam2_config_for(Path("sam2.1_hiera_base_plus.pt")) == "configs/sam2.1/sam2.1_hiera_b+.yaml"
     assert sam2_config_for(Path("sam2_hiera_tiny.pt")) == "configs/sam2/sam2_hiera_t.yaml"
     with pytest.raises(SadgsError, match="config"):
@@ -122,6 +122,6 @@ def test_a_missing_package_names_the_extra(tmp_path, monkeypatch):
         build_sam_model(checkpoint, "cpu")
     sam2_checkpoint = tmp_path / "sam2.1_hiera_large.pt"
     sam2_checkpoint.write_bytes(b"")
-    monkeypatch.setitem(sys.modules, "sam2.build_sam", None)
+    monkeypatch.setitem(sys.modules, "sam2", None)
     with pytest.raises(SadgsError, match=r"`sam2` package.*sadgs\[sam\]"):
         build_sam2_model(sam2_checkpoint, None, "cpu")

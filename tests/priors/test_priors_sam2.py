@@ -10,11 +10,11 @@ from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
 from sadgs.priors.masks import build_sam2_model
 from sadgs.priors.tracking import Sam2Propagator, TrackBook, id_maps, track
+from tiny_models import TINY_SAM2_CONFIG as TINY
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("sam2")
 
-TINY = "configs/sam2.1/sam2.1_hiera_t.yaml"
 # random weights score low: accept every mask the generator proposes
 PERMISSIVE = dict(points_per_side=3, pred_iou_thresh=-1e9, stability_score_thresh=-1e9, crop_n_layers=0, box_nms_thresh=0.99)
 SIZE = 128  # sam2_image_size: the real code path at an eighth of the released resolution
@@ -29,27 +29,16 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-@pytest.fixture(scope="module")
-def random_checkpoint(tmp_path_factory):
-    from sam2.build_sam import build_sam2
-
-    torch.manual_seed(0)
-    model = build_sam2(TINY, None, device="cpu")
-    path = tmp_path_factory.mktemp("sam2") / "sam2.1_hiera_tiny.pt"
-    torch.save({"model": model.state_dict()}, path)
-    return path
-
-
-def test_a_checkpoint_for_another_config_is_a_one_line_error(random_checkpoint):
+def test_a_checkpoint_for_another_config_is_a_one_line_error(tiny_sam2_checkpoint):
     with pytest.raises(SadgsError, match="does not match SAM2 config") as err:
-        build_sam2_model(random_checkpoint, "configs/sam2.1/sam2.1_hiera_s.yaml", "cpu")
+        build_sam2_model(tiny_sam2_checkpoint, "configs/sam2.1/sam2.1_hiera_s.yaml", "cpu")
     assert "\n" not in str(err.value)
     with pytest.raises(SadgsError, match="not a SAM2 config"):
-        build_sam2_model(random_checkpoint, "configs/nope.yaml", "cpu")
+        build_sam2_model(tiny_sam2_checkpoint, "configs/nope.yaml", "cpu")
 
 
-def test_random_sam2_video_predictor_propagates_three_frames(random_checkpoint, tmp_path):
-    predictor = build_sam2_model(random_checkpoint, TINY, "cpu", video=True, image_size=SIZE)
+def test_random_sam2_video_predictor_propagates_three_frames(tiny_sam2_checkpoint, tmp_path):
+    predictor = build_sam2_model(tiny_sam2_checkpoint, TINY, "cpu", video=True, image_size=SIZE)
     rng = np.random.default_rng(0)
     frames = [(rng.random((32, 48, 3)) * 255).astype(np.uint8) for _ in range(3)]
     first = np.zeros((32, 48), dtype=np.int32)
@@ -69,7 +58,7 @@ def test_random_sam2_video_predictor_propagates_three_frames(random_checkpoint, 
     assert not list(tmp_path.iterdir())  # the JPEG folder is removed
 
 
-def test_stage_tracks_a_small_scene_with_random_sam2(random_checkpoint, tmp_path):
+def test_stage_tracks_a_small_scene_with_random_sam2(tiny_sam2_checkpoint, tmp_path):
     """The stage's SAM2 path end to end: detection every 5 frames, propagation, compact ids per camera."""
     import importlib.util
     from pathlib import Path
@@ -84,8 +73,8 @@ def test_stage_tracks_a_small_scene_with_random_sam2(random_checkpoint, tmp_path
     spec_.loader.exec_module(builders)
     root = builders.pinhole_colmap_scene(tmp_path / "scene", n=7, size=(48, 32))
     cameras = load_scene(root, DataConfig(test_every=0)).cameras
-    cfg = PriorsConfig(**PERMISSIVE, sam2_image_size=SIZE, device="cpu", masks=f"sam2:{random_checkpoint}")
-    maps, mapping, order, stats = tracked_masks(cameras, parse_mask_spec(cfg.masks), cfg, tmp_path)
+    cfg = PriorsConfig(**PERMISSIVE, sam2_image_size=SIZE, masks=f"sam2:{tiny_sam2_checkpoint}")
+    maps, mapping, order, stats = tracked_masks(cameras, parse_mask_spec(cfg.masks), cfg, tmp_path, torch.device("cpu"))
     assert len(maps) == 7 and all(m.shape == (32, 48) and m.dtype == np.int32 for m in maps)
     assert mapping == {} and sorted(order) == list(range(7))
     assert maps[0].max() >= 1 and stats["events"]["new"] >= 1

@@ -28,21 +28,22 @@ class PriorsCommand:
         import dataclasses
 
         from sadgs.config import preset
-        from sadgs.priors.stage import check_specs, resolve_specs, run_priors
+        from sadgs.priors.stage import preflight_priors, run_priors
         from sadgs.runs import RunFolder
+        from sadgs.runtime import start_runtime
+        from sadgs.scene import load_scene
 
-        priors = resolve_specs(self.priors, self.scene)
-        check_specs(priors)
         run = RunFolder(self.out)
         existing = run.config_path.exists()
         cfg = run.load_config() if existing else preset(self.preset)
         # the masks must be at the resolution the geometry trained at: an existing run keeps its data section
         data = cfg.data if existing else self.data
+        priors = preflight_priors(self.priors, load_scene(self.scene, data), self.text_encoder)
         cfg = dataclasses.replace(cfg, data=data, priors=priors, text_encoder=self.text_encoder, anchors=self.anchors)
         run.save_config(cfg)
         if not run.manifest().get("data"):
             run.set_data(self.scene)
-        metrics = run_priors(self.scene, run, cfg)
+        metrics = run_priors(self.scene, run, cfg, start_runtime(cfg.runtime))
         print(
             f"priors: {metrics['tracks']} tracks, {metrics['described_tracks']} described "
             f"({metrics['descriptions']} descriptions, {metrics['rejected_answers']} rejected) → {run.root / 'priors'}"

@@ -24,14 +24,21 @@ import urllib.request
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence
 
 import numpy as np
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError, input_error
-from sadgs.io import write_json
+from sadgs.io import read_json, write_json
 
+if TYPE_CHECKING:
+    import torch
+
+PREFLIGHT_TIMEOUT_S = 5.0
+"""How long the check before a run waits for an OpenAI-compatible server's model list."""
+QWEN3_VL_TRANSFORMERS = (4, 57)
+"""The first transformers release with Qwen3-VL."""
 REFUSAL_MARKERS = ("sorry", "cannot", "can't", "unable", "i am", "i'm", "there is no", "not sure", "image shows")
 
 
@@ -120,6 +127,44 @@ class VisionDescriber(Protocol):
         """The raw answer (normally text) for one image."""
 
 
+def _headers(api_key: str) -> dict[str, str]:
+    headers = {"Content-Type": "application/json"}
+    if api_key:
+        headers["Authorization"] = f"Bearer {api_key}"
+    return headers
+
+
+def first_listed_model(listing: Any, url: str) -> str:
+    """The first model of an OpenAI-compatible `/models` answer: the one a server without a named model serves."""
+    try:
+        return str(listing["data"][0]["id"])
+    except (TypeError, KeyError, IndexError):
+        raise SadgsError(f"{url}: cannot tell which model to use (pass --priors.vlm-model or set SADGS_VLM_MODEL)") from None
+
+
+def check_openai_server(base_url: str, cfg: PriorsConfig) -> None:
+    """One GET `<base_url>/models` with a short timeout, so that a server that is down, or a wrong URL,
+    fails before any long work rather than after the retries of the first description."""
+    url = f"{base_url.rstrip('/')}/models"
+    request = urllib.request.Request(url, headers=_headers(os.environ.get("OPENAI_API_KEY", "")))
+    try:
+        with urllib.request.urlopen(request, timeout=min(cfg.timeout_s, PREFLIGHT_TIMEOUT_S)) as response:
+            body = response.read()
+    except urllib.error.HTTPError as exc:
+        raise input_error(url, f"HTTP {exc.code}", "check the URL (most servers want it to end in /v1) and OPENAI_API_KEY") from None
+    except (urllib.error.URLError, socket.timeout, TimeoutError, ConnectionError) as exc:
+        reason = str(getattr(exc, "reason", exc)) or type(exc).__name__
+        raise input_error(
+            url, f"no answer ({reason})", "start the server, e.g. `vllm serve Qwen/Qwen3-VL-8B-Instruct --port 8000`, or check the URL"
+        ) from None
+    try:
+        listing = json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise input_error(url, "answers, but not with JSON: not an OpenAI-compatible server", "check the URL") from None
+    if not (cfg.vlm_model or os.environ.get("SADGS_VLM_MODEL")):
+        first_listed_model(listing, url)
+
+
 class OpenAIDescriber:
     """Any OpenAI-compatible /chat/completions server, through urllib; retries with exponential backoff."""
 
@@ -131,12 +176,6 @@ class OpenAIDescriber:
         self.api_key = api_key if api_key is not None else os.environ.get("OPENAI_API_KEY", "")
         self.model = model or cfg.vlm_model or os.environ.get("SADGS_VLM_MODEL") or self._first_model()
 
-    def _headers(self) -> dict[str, str]:
-        headers = {"Content-Type": "application/json"}
-        if self.api_key:
-            headers["Authorization"] = f"Bearer {self.api_key}"
-        return headers
-
     def _request(self, path: str, payload: dict | None) -> Any:
         url = f"{self.base_url}{path}"
         data = None if payload is None else json.dumps(payload).encode("utf-8")
@@ -144,7 +183,7 @@ class OpenAIDescriber:
         for attempt in range(self.cfg.max_retries + 1):
             if attempt:
                 time.sleep(self.cfg.backoff_s * 2 ** (attempt - 1))
-            request = urllib.request.Request(url, data=data, headers=self._headers(), method="GET" if data is None else "POST")
+            request = urllib.request.Request(url, data=data, headers=_headers(self.api_key), method="GET" if data is None else "POST")
             try:
                 with urllib.request.urlopen(request, timeout=self.cfg.timeout_s) as response:
                     body = response.read()
@@ -167,13 +206,7 @@ class OpenAIDescriber:
         )
 
     def _first_model(self) -> str:
-        listing = self._request("/models", None)
-        try:
-            return str(listing["data"][0]["id"])
-        except (TypeError, KeyError, IndexError):
-            raise SadgsError(
-                f"{self.base_url}/models: cannot tell which model to use (pass --priors.vlm-model or set SADGS_VLM_MODEL)"
-            ) from None
+        return first_listed_model(self._request("/models", None), f"{self.base_url}/models")
 
     def ask(self, image_png: bytes, prompt: str, temperature: float) -> Any:
         url = "data:image/png;base64," + base64.b64encode(image_png).decode("ascii")
@@ -198,28 +231,46 @@ class OpenAIDescriber:
         return content
 
 
+def check_qwen_folder(path: Path) -> None:
+    """Check a Qwen3-VL folder without loading it: its config.json parses and names a Qwen3-VL model, weights
+    lie next to it, and the installed transformers knows the architecture."""
+    config_path = path / "config.json"
+    if not config_path.is_file():
+        raise input_error(path, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder")
+    config = read_json(config_path)
+    model_type = config.get("model_type") if isinstance(config, dict) else None
+    if model_type != "qwen3_vl":
+        raise input_error(config_path, f"model_type {model_type!r} is not a Qwen3-VL model ('qwen3_vl')", "give a Qwen3-VL folder, e.g. Qwen/Qwen3-VL-8B-Instruct")
+    if not any(path.glob("*.safetensors")):
+        raise input_error(path, "no *.safetensors weights next to config.json", "finish the download into this folder")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        installed = version("transformers")
+    except PackageNotFoundError:
+        installed = None
+    if installed is None or tuple(int(n) for n in re.findall(r"\d+", installed)[:2]) < QWEN3_VL_TRANSFORMERS:
+        raise SadgsError(
+            f"qwen3-vl descriptions need transformers >= {'.'.join(map(str, QWEN3_VL_TRANSFORMERS))} (found {installed or 'none'}; pip install 'sadgs[vlm]')"
+        )
+
+
 class QwenVLDescriber:
     """Local Qwen3-VL weights through transformers (`Qwen3VLForConditionalGeneration` + `AutoProcessor`)."""
 
     backend = "qwen3-vl"
 
-    def __init__(self, path: Path, cfg: PriorsConfig, device: str = "auto"):
-        from sadgs.priors.masks import resolve_device
-
+    def __init__(self, path: Path, cfg: PriorsConfig, device: torch.device | str):
+        """Load the weights onto `device` (the runtime's): bfloat16 on CUDA, float32 on the CPU."""
         path = Path(path).expanduser()
-        if not (path / "config.json").is_file():
-            raise input_error(
-                path, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder"
-            )
-        try:
-            import torch
-            from transformers import AutoProcessor, Qwen3VLForConditionalGeneration
-        except ImportError:
-            raise SadgsError("qwen3-vl descriptions need transformers >= 4.57 (pip install 'sadgs[vlm]')") from None
+        check_qwen_folder(path)
+        import torch
+        from transformers import AutoProcessor, Qwen3VLForConditionalGeneration
+
         self.cfg = cfg
         self.model = path.name
-        self.device = resolve_device(device)
-        dtype = torch.bfloat16 if self.device.startswith("cuda") else torch.float32
+        self.device = torch.device(device)
+        dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
         self.processor = AutoProcessor.from_pretrained(str(path))
         self.net = Qwen3VLForConditionalGeneration.from_pretrained(str(path), dtype=dtype).to(self.device).eval()
 
@@ -322,19 +373,26 @@ class DescriberSpec:
     """`qwen3-vl`, `openai` or `file`."""
     target: str
 
+    def __str__(self) -> str:
+        """The spec as `--priors.describer` takes it (what a run's config.json records)."""
+        return f"{self.kind}:{self.target}"
+
 
 def parse_describer_spec(spec: str) -> DescriberSpec:
     kind, _, target = spec.partition(":")
     if kind not in ("qwen3-vl", "openai", "file") or not target:
         raise SadgsError(f"--priors.describer {spec!r}: expected qwen3-vl:<path>, openai:<base_url> or file:<json>")
+    if kind == "openai" and not target.startswith(("http://", "https://")):
+        raise SadgsError(f"--priors.describer {spec!r}: the server's base URL starts with http:// or https:// (e.g. openai:http://localhost:8000/v1)")
     return DescriberSpec(kind, target)
 
 
-def build_describer(spec: DescriberSpec, cfg: PriorsConfig) -> VisionDescriber:
+def build_describer(spec: DescriberSpec, cfg: PriorsConfig, device: torch.device | str) -> VisionDescriber:
+    """The VLM backend of a spec; a local model runs on `device` (the runtime's)."""
     if spec.kind == "openai":
         return OpenAIDescriber(spec.target, cfg)
     if spec.kind == "qwen3-vl":
-        return QwenVLDescriber(Path(spec.target), cfg, cfg.device)
+        return QwenVLDescriber(Path(spec.target), cfg, device)
     raise ValueError(f"{spec.kind} is not a VLM backend")
 
 

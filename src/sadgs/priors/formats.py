@@ -59,7 +59,11 @@ def read_descriptions(path: Path | str) -> dict[int, list[dict[str, str]]]:
     path = Path(path)
     data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("tracks"), dict):
-        raise input_error(path, 'not a descriptions file (expected {"tracks": {id: [{"view", "text"}]}})')
+        raise input_error(path, f'not a descriptions file (expected {{"format": "{DESCRIPTIONS_FORMAT}", "tracks": {{id: [{{"view", "text"}}]}}}})')
+    if data.get("format") != DESCRIPTIONS_FORMAT:
+        raise input_error(
+            path, f"format {data.get('format')!r} is not {DESCRIPTIONS_FORMAT!r}", f'add "format": "{DESCRIPTIONS_FORMAT}" to the file'
+        )
     tracks: dict[int, list[dict[str, str]]] = {}
     for key, entries in data["tracks"].items():
         try:
@@ -77,6 +81,7 @@ def read_descriptions(path: Path | str) -> dict[int, list[dict[str, str]]]:
 
 
 def write_descriptions(path: Path | str, tracks: dict[int, list[dict[str, str]]]) -> None:
+    """Write the descriptions file (atomically, so an interrupted stage never leaves half a file)."""
     write_json(
         path,
         {

@@ -13,18 +13,25 @@ H×W id map without per-pixel Python loops:
 from __future__ import annotations
 
 import math
+import pickle
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError, input_error
 
+if TYPE_CHECKING:
+    import torch
+
 SAM2_CHECKPOINTS_URL = "https://github.com/facebookresearch/sam2#download-checkpoints"
 SAM_CHECKPOINTS_URL = "https://github.com/facebookresearch/segment-anything#model-checkpoints"
 SAM2_SIZE_CODES = {"tiny": "t", "small": "s", "base_plus": "b+", "large": "l"}
+SAM_WIDTHS = {"vit_b": 768, "vit_l": 1024, "vit_h": 1280}
+"""Image-encoder width of the original SAM's three architectures (segment_anything's build_sam_vit_*)."""
 
 
 # ---- overlaps and NMS ------------------------------------------------------------------------------
@@ -180,14 +187,6 @@ def _first_line(exc: BaseException) -> str:
     return (lines[0] if lines else type(exc).__name__)[:160]
 
 
-def resolve_device(device: str) -> str:
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def sam2_config_for(checkpoint: Path) -> str:
     """The packaged SAM2 config that matches a release checkpoint's name (sam2.1_hiera_large.pt → ..._l.yaml)."""
     stem = checkpoint.stem
@@ -202,13 +201,70 @@ def sam2_config_for(checkpoint: Path) -> str:
     )
 
 
-def check_sam2_checkpoint(checkpoint: Path) -> None:
+def read_checkpoint(path: Path, what: str) -> Any:
+    """A torch checkpoint's contents, without reading its tensors where possible (a zip checkpoint is
+    memory-mapped, so checking a 900 MB file costs milliseconds); unreadable files are a one-line error."""
+    import torch
+
+    try:
+        # legacy (non-zip) checkpoints cannot be memory-mapped: they are read whole
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
+    except (RuntimeError, OSError, EOFError, ValueError, KeyError, IndexError, pickle.UnpicklingError) as exc:
+        raise input_error(
+            path, f"not a readable {what} checkpoint ({_first_line(exc)[:100]})", "the file is corrupt or truncated: download it again"
+        ) from None
+
+
+def _sam2_package() -> Path:
+    """The installed sam2 package's folder (its configs live there)."""
+    try:
+        import sam2
+    except ImportError:
+        raise SadgsError("SAM2 masks need the `sam2` package (pip install 'sadgs[sam]')") from None
+    return Path(sam2.__file__).parent
+
+
+def check_sam2_checkpoint(checkpoint: Path, config: str | None) -> str:
+    """Check a SAM2 checkpoint and its config before any model is built; returns the config name.
+
+    The file must exist and read as a SAM2 state dict, the config (given, or inferred from a release file
+    name) must be one the installed sam2 package ships, and the image encoder's width and depth stated by
+    the config must be those of the checkpoint, so that a tiny checkpoint with a large config fails here."""
     if not checkpoint.is_file():
         raise input_error(
             checkpoint,
             "SAM2 checkpoint not found",
             f"download e.g. sam2.1_hiera_large.pt from {SAM2_CHECKPOINTS_URL} and give its path as sam2:<file>",
         )
+    config = config or sam2_config_for(checkpoint)
+    package = _sam2_package()
+    config_file = next((package / name for name in (config, f"{config}.yaml") if (package / name).is_file()), None)
+    if config_file is None:
+        raise SadgsError(
+            f"{config}: not a SAM2 config of the installed sam2 (use one packaged with sam2, e.g. configs/sam2.1/sam2.1_hiera_l.yaml)"
+        )
+    state = read_checkpoint(checkpoint, "SAM2")
+    weights = state.get("model") if isinstance(state, dict) else None
+    patch = weights.get("image_encoder.trunk.patch_embed.proj.weight") if isinstance(weights, dict) else None
+    if patch is None:
+        raise input_error(checkpoint, "not a SAM2 checkpoint (no image encoder weights under 'model')", "give a SAM2 release checkpoint")
+    import inspect
+
+    from omegaconf import OmegaConf
+    from sam2.modeling.backbones.hieradet import Hiera
+
+    trunk = OmegaConf.load(config_file).model.image_encoder.trunk
+    defaults = inspect.signature(Hiera).parameters  # what a config leaves out, Hiera's own defaults fill in
+    stated = (int(trunk.get("embed_dim", defaults["embed_dim"].default)), sum(trunk.get("stages", defaults["stages"].default)))
+    blocks = 1 + max((int(k.split(".")[3]) for k in weights if k.startswith("image_encoder.trunk.blocks.")), default=-1)
+    found = (int(patch.shape[0]), blocks)
+    if found != stated:
+        raise input_error(
+            checkpoint,
+            f"does not match SAM2 config {config} (checkpoint: {found[0]}-d, {found[1]} blocks; config: {stated[0]}-d, {stated[1]} blocks)",
+            "pass the matching config: sam2:<checkpoint>,<config>",
+        )
+    return config
 
 
 def sam2_resolution_overrides(image_size: int | None) -> list[str]:
@@ -226,25 +282,16 @@ def sam2_resolution_overrides(image_size: int | None) -> list[str]:
 
 
 def build_sam2_model(
-    checkpoint: Path, config: str | None, device: str, *, video: bool = False, image_size: int | None = None
+    checkpoint: Path, config: str | None, device: torch.device | str, *, video: bool = False, image_size: int | None = None
 ):
-    """Build SAM2 (image model, or the video predictor) from a checkpoint and config on the user's disk."""
-    check_sam2_checkpoint(checkpoint)
-    config = config or sam2_config_for(checkpoint)
-    try:
-        from hydra.errors import MissingConfigException
-        from sam2.build_sam import build_sam2, build_sam2_video_predictor
-    except ImportError:
-        raise SadgsError("SAM2 masks need the `sam2` package (pip install 'sadgs[sam]')") from None
+    """Build SAM2 (image model, or the video predictor) on the runtime's device from a checkpoint and
+    config on the user's disk."""
+    config = check_sam2_checkpoint(checkpoint, config)
+    from sam2.build_sam import build_sam2, build_sam2_video_predictor
+
     builder = build_sam2_video_predictor if video else build_sam2
     try:
-        return builder(
-            config, str(checkpoint), device=resolve_device(device), hydra_overrides_extra=sam2_resolution_overrides(image_size)
-        )
-    except MissingConfigException:
-        raise SadgsError(
-            f"{config}: not a SAM2 config (use one packaged with sam2, e.g. configs/sam2.1/sam2.1_hiera_l.yaml)"
-        ) from None
+        return builder(config, str(checkpoint), device=str(device), hydra_overrides_extra=sam2_resolution_overrides(image_size))
     except (RuntimeError, KeyError) as exc:
         raise input_error(checkpoint, f"does not match SAM2 config {config} ({_first_line(exc)})", "pass the matching config") from None
 
@@ -259,26 +306,41 @@ def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
     return AmgGenerator(amg)
 
 
-def check_sam_checkpoint(checkpoint: Path) -> None:
+def check_sam_checkpoint(checkpoint: Path) -> str:
+    """Check a SAM checkpoint before the model is built; returns its architecture (`vit_h` unless the file
+    name says `vit_l` / `vit_b`), whose width the checkpoint's patch embedding must have."""
     if not checkpoint.is_file():
         raise input_error(
             checkpoint, "SAM checkpoint not found", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
         )
-
-
-def build_sam_model(checkpoint: Path, device: str):
-    """Build the original SAM (ViT-H by default; ViT-L/B when the file name says so) from a checkpoint."""
-    check_sam_checkpoint(checkpoint)
     try:
-        from segment_anything import sam_model_registry
+        import segment_anything  # noqa: F401
     except ImportError:
         raise SadgsError("SAM masks need the `segment-anything` package (pip install 'sadgs[sam]')") from None
-    arch = next((a for a in ("vit_b", "vit_l", "vit_h") if a in checkpoint.name), "vit_h")
+    arch = next((a for a in SAM_WIDTHS if a in checkpoint.name), "vit_h")
+    state = read_checkpoint(checkpoint, "SAM")
+    patch = state.get("image_encoder.patch_embed.proj.weight") if isinstance(state, dict) else None
+    if patch is None:
+        raise input_error(checkpoint, "not a SAM checkpoint (no image encoder weights)", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}")
+    if int(patch.shape[0]) != SAM_WIDTHS[arch]:
+        raise input_error(
+            checkpoint,
+            f"holds a {int(patch.shape[0])}-d image encoder, not SAM {arch} ({SAM_WIDTHS[arch]}-d)",
+            "name the file after its architecture (sam_vit_b…, sam_vit_l…, sam_vit_h…)",
+        )
+    return arch
+
+
+def build_sam_model(checkpoint: Path, device: torch.device | str):
+    """Build the original SAM (ViT-H by default; ViT-L/B when the file name says so) on the runtime's device."""
+    arch = check_sam_checkpoint(checkpoint)
+    from segment_anything import sam_model_registry
+
     try:
         model = sam_model_registry[arch](checkpoint=str(checkpoint))
     except (RuntimeError, KeyError) as exc:
         raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({_first_line(exc)})") from None
-    return model.to(resolve_device(device)).eval()
+    return model.to(device).eval()
 
 
 def sam_generator(model, cfg: PriorsConfig) -> AmgGenerator:
@@ -300,9 +362,20 @@ class MaskSpec:
     def imported(self) -> bool:
         return self.kind.startswith("import-")
 
+    def __str__(self) -> str:
+        """The spec as `--priors.masks` takes it (what a run's config.json records)."""
+        return f"{self.kind}:{self.path}" + (f",{self.config}" if self.config else "")
+
 
 def parse_mask_spec(spec: str) -> MaskSpec:
     kind, _, rest = spec.partition(":")
+    if kind == "sam2" and not rest:
+        raise SadgsError(
+            f"--priors.masks {spec!r}: SAM2 needs its checkpoint file: sam2:<checkpoint.pt>[,<config>] "
+            f"(download e.g. sam2.1_hiera_large.pt from {SAM2_CHECKPOINTS_URL})"
+        )
+    if kind == "sam" and not rest:
+        raise SadgsError(f"--priors.masks {spec!r}: SAM needs its checkpoint file: sam:<sam_vit_h_4b8939.pth> (from {SAM_CHECKPOINTS_URL})")
     if kind not in ("sam2", "sam", "import-deva", "import-gg") or not rest:
         raise SadgsError(
             f"--priors.masks {spec!r}: expected sam2:<checkpoint>[,<config>], sam:<checkpoint>, "

@@ -10,16 +10,15 @@ Outputs (registered with the run's manifest, so an interrupted stage is not mark
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
 from sadgs.config import PipelineConfig, PriorsConfig
-from sadgs.errors import SadgsError, input_error
+from sadgs.errors import SadgsError
 from sadgs.io import write_json
 from sadgs.priors.describers import (
     AnswerCache,
@@ -31,49 +30,23 @@ from sadgs.priors.describers import (
     select_views,
 )
 from sadgs.priors.formats import write_descriptions, write_track_mask
-from sadgs.priors.masks import MaskSpec, check_sam2_checkpoint, check_sam_checkpoint, parse_mask_spec
+from sadgs.priors.masks import MaskSpec, parse_mask_spec
+from sadgs.priors.preflight import preflight_priors
 from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_maps, import_tracks, track
-from sadgs.runs import RunFolder
+from sadgs.runs import RunFolder, text_cache_dir
+
+if TYPE_CHECKING:
+    import torch
+
+    from sadgs.priors.text_encoders import TextEncoder
+    from sadgs.runtime import Runtime
 
 
-SCENE_DEFAULTS = {"import-gg": "object_mask", "import-deva": "Annotations", "file": "descriptions.json"}
-"""A bare `import-gg`, `import-deva` or `file` spec means the scene's own tracks or descriptions file
-(Gaussian Grouping's and `sadgs synth`'s layout)."""
-
-
-def resolve_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
-    """Fill bare specs in with the scene's paths, so the run's config.json records what was used."""
-    changes = {}
-    for name in ("masks", "describer"):
-        value = getattr(cfg, name)
-        if value in SCENE_DEFAULTS:
-            changes[name] = f"{value}:{Path(scene) / SCENE_DEFAULTS[value]}"
-    return dataclasses.replace(cfg, **changes) if changes else cfg
-
-
-def check_specs(cfg: PriorsConfig) -> MaskSpec:
-    """Fail fast on bad specs and missing files, before the scene is loaded or a model is built."""
-    spec = parse_mask_spec(cfg.masks)
-    if spec.kind == "sam2":
-        check_sam2_checkpoint(spec.path)
-    elif spec.kind == "sam":
-        check_sam_checkpoint(spec.path)
-        if cfg.video_checkpoint:
-            check_sam2_checkpoint(Path(cfg.video_checkpoint.partition(",")[0]).expanduser())
-    elif spec.imported and not spec.path.is_dir():
-        raise input_error(spec.path, "mask folder not found", "give the folder of <image stem>.png masks")
-    describer = parse_describer_spec(cfg.describer)
-    if describer.kind == "file" and not Path(describer.target).is_file():
-        raise input_error(describer.target, "descriptions file not found", "write one or use qwen3-vl:/openai:")
-    if describer.kind == "qwen3-vl" and not (Path(describer.target).expanduser() / "config.json").is_file():
-        raise input_error(
-            describer.target, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder"
-        )
-    return spec
-
-
-def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir: Path) -> tuple[list[np.ndarray], dict[int, int], list[int], dict]:
-    """Track id maps per camera (in the cameras' order), imported id → sadgs id, tracking order, stats."""
+def tracked_masks(
+    cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir: Path, device: torch.device | str
+) -> tuple[list[np.ndarray], dict[int, int], list[int], dict]:
+    """Track id maps per camera (in the cameras' order), imported id → sadgs id, tracking order, stats;
+    SAM/SAM2 run on `device` (the runtime's)."""
     centers = np.stack([c.center for c in cameras]) if cameras else np.zeros((0, 3))
     order, is_video = frame_order(centers, cfg.video_jump_ratio)
     stats: dict = {"frame_order": "name" if is_video else "nearest-neighbour chain"}
@@ -96,16 +69,16 @@ def tracked_masks(cameras: Sequence, spec: MaskSpec, cfg: PriorsConfig, workdir:
         )
     detect_every = cfg.detect_every
     if spec.kind == "sam2":
-        generator = sam2_generator(build_sam2_model(spec.path, spec.config, cfg.device, image_size=cfg.sam2_image_size), cfg)
+        generator = sam2_generator(build_sam2_model(spec.path, spec.config, device, image_size=cfg.sam2_image_size), cfg)
         video = (spec.path, spec.config)
     else:
-        generator = sam_generator(build_sam_model(spec.path, cfg.device), cfg)
+        generator = sam_generator(build_sam_model(spec.path, device), cfg)
         video = None
         if cfg.video_checkpoint:
             path, _, config = cfg.video_checkpoint.partition(",")
             video = (Path(path).expanduser(), config or None)
     if video is not None:
-        predictor = build_sam2_model(video[0], video[1], cfg.device, video=True, image_size=cfg.sam2_image_size)
+        predictor = build_sam2_model(video[0], video[1], device, video=True, image_size=cfg.sam2_image_size)
         propagate = Sam2Propagator(predictor, frames, workdir)
     else:
         detect_every = 1
@@ -139,21 +112,21 @@ def _carry_previous(start: int, masks: dict, n: int) -> list[dict]:
     return [dict(masks) for _ in range(n)]
 
 
-def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
-    """Build the priors of one scene into `run`; returns the stage metrics."""
+def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig, runtime: Runtime) -> dict:
+    """Build the priors of one scene into `run` on the runtime's device; returns the stage metrics.
+    Everything checkable is checked (`preflight_priors`) before the stage is marked running."""
+    from sadgs.priors.text_encoders import get_text_encoder
     from sadgs.scene import load_image, load_scene
 
-    pcfg = resolve_specs(cfg.priors, scene_path)
-    spec = check_specs(pcfg)
-    describer_spec = parse_describer_spec(pcfg.describer)
     scene = load_scene(Path(scene_path), cfg.data)
+    pcfg = preflight_priors(cfg.priors, scene, cfg.text_encoder)
+    spec = parse_mask_spec(pcfg.masks)
+    describer_spec = parse_describer_spec(pcfg.describer)
     cameras = scene.train_cameras
-    if not cameras:
-        raise SadgsError(f"{scene_path}: no training images")
     out_dir = run.stage_dir("priors")
     mask_dir = out_dir / "masks"
     with run.stage("priors") as record:
-        maps, id_mapping, order, stats = tracked_masks(cameras, spec, pcfg, out_dir)
+        maps, id_mapping, order, stats = tracked_masks(cameras, spec, pcfg, out_dir, runtime.device)
         max_id = max((int(m.max()) for m in maps), default=0)
         if max_id >= 1 << 16:
             raise SadgsError(f"{spec.path}: track id {max_id} does not fit a 16-bit mask (import DEVA masks with import-deva:)")
@@ -173,7 +146,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
             asked = cached = 0
         else:
             views = representative_views(cameras, maps, order, track_ids, pcfg, load_image)
-            describer = build_describer(describer_spec, pcfg)
+            describer = build_describer(describer_spec, pcfg, runtime.device)
             cache = AnswerCache(Path(pcfg.cache_dir) if pcfg.cache_dir else out_dir / "vlm_cache")
             with tqdm(total=sum(len(v) for v in views.values()), desc="priors: describe") as bar:
                 result = describe_tracks(views, describer, pcfg, cache, progress=bar.update)
@@ -187,8 +160,9 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
         write_json(record.output(out_dir / "descriptions_log.json"), log)
         write_descriptions(record.output(out_dir / "descriptions.json"), descriptions)
 
-        anchors_outputs = build_and_save_anchors(descriptions, cfg, out_dir)
-        for path in anchors_outputs:
+        # the run's text cache: the semantic stage embeds the same description texts again
+        encoder = get_text_encoder(cfg.text_encoder, text_cache_dir(run.root), runtime.device)
+        for path in build_and_save_anchors(descriptions, cfg, out_dir, encoder):
             record.output(path)
         record.metrics.update(
             tracks=len(track_ids),
@@ -198,6 +172,7 @@ def run_priors(scene_path: Path, run: RunFolder, cfg: PipelineConfig) -> dict:
             vlm_requests=asked,
             vlm_cached=cached,
             frame_order=stats["frame_order"],
+            device=str(runtime.device),
         )
         return dict(record.metrics)
 
@@ -259,14 +234,10 @@ def plot_tracks(cameras, maps, order, load_image, path: Path, n_views: int = 8) 
     plt.close(fig)
 
 
-def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path) -> list[Path]:
-    """Consensus anchors from the descriptions (sadgs.priors.anchors, owned by the encoders module)."""
+def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path, encoder: TextEncoder) -> list[Path]:
+    """Consensus anchors from the descriptions (sadgs.priors.anchors), embedded by `encoder`."""
     from sadgs.priors import anchors as anchor_module
-    from sadgs.priors.text_encoders import get_text_encoder
 
-    # the encoder caches what it downloads or builds next to the run's other priors
-
-    encoder = get_text_encoder(cfg.text_encoder, None)
     anchors = anchor_module.build_anchors(descriptions, encoder, cfg.anchors)
     anchor_module.save_anchors(anchors, out_dir)
     anchor_module.plot_anchor_similarity(anchors, out_dir / "anchor_similarity.png", cfg.anchors.similarity_mark)

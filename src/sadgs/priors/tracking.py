@@ -23,7 +23,7 @@ import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.priors.formats import read_track_mask
 from sadgs.priors.masks import grid_iou, mask_grid, segments
+
+if TYPE_CHECKING:
+    from sadgs.scene.types import Camera
 
 Masks = dict[int, np.ndarray]
 """Track id → boolean H×W mask of one frame."""
@@ -283,17 +286,23 @@ class Sam2Propagator:
 # ---- imports ----------------------------------------------------------------------------------------
 
 
-def resize_ids(ids: np.ndarray, width: int, height: int, path: Path) -> np.ndarray:
-    """Nearest-neighbour resize of an id map to width×height; an aspect ratio that differs is an error."""
-    h, w = ids.shape
-    if (w, h) == (width, height):
-        return ids
+def check_mask_aspect(shape: tuple[int, int], width: int, height: int, path: Path) -> None:
+    """A mask of another size is resized, but one of another aspect ratio belongs to other images: an error."""
+    h, w = shape
     if abs(w / h - width / height) > 0.02 * (width / height):
         raise input_error(
             path,
             f"mask size {w}×{h} matches no image size (the image is {width}×{height}: the aspect ratio differs)",
             "make the masks from the same images",
         )
+
+
+def resize_ids(ids: np.ndarray, width: int, height: int, path: Path) -> np.ndarray:
+    """Nearest-neighbour resize of an id map to width×height; an aspect ratio that differs is an error."""
+    h, w = ids.shape
+    if (w, h) == (width, height):
+        return ids
+    check_mask_aspect((h, w), width, height, path)
     from PIL import Image
 
     return np.asarray(Image.fromarray(ids.astype(np.int32), mode="I").resize((width, height), Image.NEAREST)).astype(np.int32)
@@ -304,6 +313,34 @@ def find_mask_file(directory: Path, stem: str) -> Path | None:
         if candidate.is_file():
             return candidate
     return None
+
+
+def check_imported_masks(directory: Path, cameras: Sequence[Camera]) -> set[int]:
+    """Check an imported mask folder against the scene before any long work: every training image has a
+    mask, and every mask of a view reads and has its image's aspect ratio. Returns the ids the masks hold
+    (held-out views included, where they have masks), to check a descriptions file against."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise input_error(directory, "mask folder not found", "give the folder of <image stem>.png masks")
+    train = [c for c in cameras if c.split == "train"]
+    missing = [c for c in train if find_mask_file(directory, Path(c.name).stem) is None]
+    if missing:
+        raise input_error(
+            directory / f"{Path(missing[0].name).stem}.png",
+            f"no tracked mask for training image {missing[0].name} ({len(missing)} of {len(train)} have none)",
+            "every training image needs a mask named after it",
+        )
+    ids: set[int] = set()
+    for camera in cameras:
+        path = find_mask_file(directory, Path(camera.name).stem)
+        if path is None:
+            continue  # a held-out view without a mask: it gets no priors anyway
+        mask = read_track_mask(path)
+        check_mask_aspect(mask.shape, camera.width, camera.height, path)
+        # bincount is ~30x faster than np.unique on 8/16-bit ids; DEVA's long RGB ids need the sort
+        present = np.flatnonzero(np.bincount(mask.ravel())) if mask.max(initial=0) < 1 << 17 else np.unique(mask)
+        ids.update(int(v) for v in present if v != 0)
+    return ids
 
 
 def import_tracks(
