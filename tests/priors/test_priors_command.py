@@ -4,7 +4,6 @@ bad input leaves the stage not complete."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -30,3 +30,15 @@ def tiny_sam():
     return _build_sam(
         encoder_embed_dim=TINY_SAM_WIDTH, encoder_depth=1, encoder_num_heads=1, encoder_global_attn_indexes=[0], checkpoint=None
     ).eval()
+
+
+def save_one_block_vit_b_sam(path: Path) -> Path:
+    """The original SAM at ViT-B's width (768) with one encoder block: the shape checks of a release
+    ViT-B checkpoint hold, at a twentieth of its size."""
+    import torch
+    from segment_anything.build_sam import _build_sam
+
+    torch.manual_seed(0)
+    model = _build_sam(encoder_embed_dim=768, encoder_depth=1, encoder_num_heads=1, encoder_global_attn_indexes=[0], checkpoint=None)
+    torch.save(model.state_dict(), path)
+    return path

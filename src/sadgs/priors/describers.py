@@ -240,7 +240,9 @@ def check_qwen_folder(path: Path) -> None:
     config = read_json(config_path)
     model_type = config.get("model_type") if isinstance(config, dict) else None
     if model_type != "qwen3_vl":
-        raise input_error(config_path, f"model_type {model_type!r} is not a Qwen3-VL model ('qwen3_vl')", "give a Qwen3-VL folder, e.g. Qwen/Qwen3-VL-8B-Instruct")
+        raise input_error(
+            config_path, f"model_type {model_type!r} is not a Qwen3-VL model ('qwen3_vl')", "give a Qwen3-VL folder, e.g. Qwen/Qwen3-VL-8B-Instruct"
+        )
     if not any(path.glob("*.safetensors")):
         raise input_error(path, "no *.safetensors weights next to config.json", "finish the download into this folder")
     from importlib.metadata import PackageNotFoundError, version
@@ -250,9 +252,8 @@ def check_qwen_folder(path: Path) -> None:
     except PackageNotFoundError:
         installed = None
     if installed is None or tuple(int(n) for n in re.findall(r"\d+", installed)[:2]) < QWEN3_VL_TRANSFORMERS:
-        raise SadgsError(
-            f"qwen3-vl descriptions need transformers >= {'.'.join(map(str, QWEN3_VL_TRANSFORMERS))} (found {installed or 'none'}; pip install 'sadgs[vlm]')"
-        )
+        wanted = ".".join(map(str, QWEN3_VL_TRANSFORMERS))
+        raise SadgsError(f"qwen3-vl descriptions need transformers >= {wanted} (found {installed or 'none'}; pip install 'sadgs[vlm]')")
 
 
 class QwenVLDescriber:
@@ -383,7 +384,9 @@ def parse_describer_spec(spec: str) -> DescriberSpec:
     if kind not in ("qwen3-vl", "openai", "file") or not target:
         raise SadgsError(f"--priors.describer {spec!r}: expected qwen3-vl:<path>, openai:<base_url> or file:<json>")
     if kind == "openai" and not target.startswith(("http://", "https://")):
-        raise SadgsError(f"--priors.describer {spec!r}: the server's base URL starts with http:// or https:// (e.g. openai:http://localhost:8000/v1)")
+        raise SadgsError(
+            f"--priors.describer {spec!r}: the server's base URL starts with http:// or https:// (e.g. openai:http://localhost:8000/v1)"
+        )
     return DescriberSpec(kind, target)
 
 

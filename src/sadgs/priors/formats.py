@@ -59,7 +59,8 @@ def read_descriptions(path: Path | str) -> dict[int, list[dict[str, str]]]:
     path = Path(path)
     data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("tracks"), dict):
-        raise input_error(path, f'not a descriptions file (expected {{"format": "{DESCRIPTIONS_FORMAT}", "tracks": {{id: [{{"view", "text"}}]}}}})')
+        expected = f'{{"format": "{DESCRIPTIONS_FORMAT}", "tracks": {{id: [{{"view", "text"}}]}}}}'
+        raise input_error(path, f"not a descriptions file (expected {expected})")
     if data.get("format") != DESCRIPTIONS_FORMAT:
         raise input_error(
             path, f"format {data.get('format')!r} is not {DESCRIPTIONS_FORMAT!r}", f'add "format": "{DESCRIPTIONS_FORMAT}" to the file'

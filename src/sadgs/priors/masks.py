@@ -12,6 +12,7 @@ H×W id map without per-pixel Python loops:
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import pickle
 import zipfile
@@ -313,15 +314,15 @@ def check_sam_checkpoint(checkpoint: Path) -> str:
         raise input_error(
             checkpoint, "SAM checkpoint not found", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
         )
-    try:
-        import segment_anything  # noqa: F401
-    except ImportError:
-        raise SadgsError("SAM masks need the `segment-anything` package (pip install 'sadgs[sam]')") from None
+    if importlib.util.find_spec("segment_anything") is None:
+        raise SadgsError("SAM masks need the `segment-anything` package (pip install 'sadgs[sam]')")
     arch = next((a for a in SAM_WIDTHS if a in checkpoint.name), "vit_h")
     state = read_checkpoint(checkpoint, "SAM")
     patch = state.get("image_encoder.patch_embed.proj.weight") if isinstance(state, dict) else None
     if patch is None:
-        raise input_error(checkpoint, "not a SAM checkpoint (no image encoder weights)", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}")
+        raise input_error(
+            checkpoint, "not a SAM checkpoint (no image encoder weights)", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
+        )
     if int(patch.shape[0]) != SAM_WIDTHS[arch]:
         raise input_error(
             checkpoint,

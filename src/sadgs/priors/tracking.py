@@ -337,7 +337,7 @@ def check_imported_masks(directory: Path, cameras: Sequence[Camera]) -> set[int]
             continue  # a held-out view without a mask: it gets no priors anyway
         mask = read_track_mask(path)
         check_mask_aspect(mask.shape, camera.width, camera.height, path)
-        # bincount is ~30x faster than np.unique on 8/16-bit ids; DEVA's long RGB ids need the sort
+        # bincount is ~4x faster than np.unique on 8/16-bit ids (1.5 vs 6 ms at 960×544); DEVA's long ids need the sort
         present = np.flatnonzero(np.bincount(mask.ravel())) if mask.max(initial=0) < 1 << 17 else np.unique(mask)
         ids.update(int(v) for v in present if v != 0)
     return ids
