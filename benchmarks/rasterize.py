@@ -113,6 +113,8 @@ def time_case(scene: dict, backend: str, repeats: int) -> tuple[float, float, fl
 
 
 def run_case(backend: str, width: int, height: int, n: int, channels: int, repeats: int) -> dict:
+    from sadgs.render import deterministic
+
     if backend == "cpu":  # build / load the extension and warm the caches outside the timed runs
         small = benchmark_scene(32, 32, 200, channels)
         time_case(small, "cpu", 1)
@@ -125,7 +127,7 @@ def run_case(backend: str, width: int, height: int, n: int, channels: int, repea
         "cpu_ms_forward": round(cpu_ms_forward, 2), "cpu_ms_backward": round(cpu_ms_backward, 2),
         "pairs_per_s_forward": None if pairs is None else round(pairs / (ms_forward / 1000)),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "threads": torch.get_num_threads(),
+        "threads": torch.get_num_threads(), "deterministic": deterministic(),
     }
 
 
@@ -139,9 +141,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=0, help="timed runs per case, best kept (default: 5 for cpu, 2 for torch: torch's first run pays its allocator warm-up, 30-50%% of a run)")
     parser.add_argument("--threads", type=int, default=0, help="torch / OpenMP threads (default: torch's default)")
     parser.add_argument("--torch-all", action="store_true", help="also run torch on the cases beyond 256²/50k")
+    parser.add_argument("--deterministic", action="store_true", help="sadgs.render.set_deterministic(True): fixed-order gradient sums")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.deterministic:
+        from sadgs.render import set_deterministic
+
+        set_deterministic(True)
     single = [args.backend, args.width, args.height, args.gaussians]
     if any(v is not None for v in single):
         backend = args.backend or "cpu"
@@ -162,6 +169,8 @@ def main() -> None:
                     command += ["--repeats", str(args.repeats)]
                 if args.threads:
                     command += ["--threads", str(args.threads)]
+                if args.deterministic:
+                    command.append("--deterministic")
                 done = subprocess.run(command, capture_output=True, text=True)
                 if done.returncode != 0:
                     print(json.dumps({"backend": backend, "width": size, "height": size, "n_gaussians": n,

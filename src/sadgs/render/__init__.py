@@ -14,6 +14,7 @@ import torch
 
 from ..errors import SadgsError
 from . import gsplat_backend, torch_backend
+from .determinism import deterministic, set_deterministic
 from .projection import LOWPASS_EPS2D, project
 from .sh import sh_to_color
 
@@ -243,4 +244,7 @@ def render_gaussians(
     )
 
 
-__all__ = ["BACKENDS", "LOWPASS_EPS2D", "RenderOutput", "camera_centres", "camera_tensors", "rasterize", "render_gaussians", "resolve_backend"]
+__all__ = [
+    "BACKENDS", "LOWPASS_EPS2D", "RenderOutput", "camera_centres", "camera_tensors", "deterministic", "rasterize",
+    "render_gaussians", "resolve_backend", "set_deterministic",
+]

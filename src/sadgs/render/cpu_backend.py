@@ -1,7 +1,8 @@
 """The native CPU backend: `csrc/rasterize_cpu.cpp` (C++17 + OpenMP), compiled on first use and cached.
 
 The extension does the EWA projection (forward and hand-written backward, parallel over Gaussians), tile
-binning, per-tile depth sort, blending and its hand-written backward; SH evaluation stays in PyTorch. The build
+binning, per-tile depth sort, blending and its hand-written backward (in a fixed summation order under
+`sadgs.render.set_deterministic(True)`); SH evaluation stays in PyTorch. The build
 goes to `$SADGS_CACHE/extensions` (default `~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
 kernel or torch rebuilds. Without a working compiler, `available()` is False after one warning and
 `rasterize` falls back to the `torch` backend.
@@ -21,6 +22,7 @@ from typing import Any, Optional
 
 import torch
 
+from .determinism import deterministic
 from .projection import LOWPASS_EPS2D, Projection
 
 SOURCE = Path(__file__).with_name("csrc") / "rasterize_cpu.cpp"
@@ -139,7 +141,7 @@ class _Composite(torch.autograd.Function):
             means2d, conics, opacities, values, offsets, ids, width, height
         )
         ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last)
-        ctx.size = (width, height)
+        ctx.settings = (width, height, deterministic())
         # The depth channel is returned on its own: slicing it off outside would cost two zero-filled
         # image-sized gradients (slice backward) and their sum in every backward.
         return rendered[..., :-1], rendered[..., -1:], (1.0 - transmittance)[..., None]
@@ -156,10 +158,9 @@ class _Composite(torch.autograd.Function):
             grad_alpha = torch.zeros_like(transmittance)
         else:
             grad_alpha = grad_alpha[..., 0]
-        width, height = ctx.size
         grads = _extension().composite_backward(
             means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last,
-            grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), width, height,
+            grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), *ctx.settings,
         )
         return (*grads, None, None, None, None)
 
@@ -175,7 +176,8 @@ def composite(
     height: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Inputs (C, N, ·) on the CPU, D ≥ 1 channels; outputs the blended values without background, split as
-    (C, H, W, D − 1) and the last channel (C, H, W, 1), and the alpha (C, H, W, 1)."""
+    (C, H, W, D − 1) and the last channel (C, H, W, 1), and the alpha (C, H, W, 1). The backward sums in a
+    fixed order when `sadgs.render.deterministic()` was on at this call."""
     return _Composite.apply(means2d, conics, opacities, values, radii, depths, int(width), int(height))
 
 

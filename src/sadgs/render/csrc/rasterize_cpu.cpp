@@ -12,7 +12,9 @@
 // behind the current fragment) instead of the D channels behind it, sums each Gaussian's gradient over the
 // tile's pixels and adds
 // it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
-// nothing per pixel-Gaussian pair is ever stored.
+// nothing per pixel-Gaussian pair is ever stored. The threads take tiles dynamically, so which tiles' sums meet in
+// which copy, and the rounding, vary from run to run; the deterministic backward gives each thread a fixed range of
+// tiles instead and never uses atomics, so a fixed thread count gives bit-identical gradients.
 
 #include <torch/extension.h>
 
@@ -363,19 +365,51 @@ struct GradientSink {
 
 constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 
+// The deterministic backward's static partition: thread `thread` of `team` gets the jobs [begin, end), contiguous
+// ranges of about equal cost, where a tile costs 1 + the length of its list walked back to front (the forward's
+// largest `last`). It depends only on the data and the team size, so every run sums the same tiles in each thread.
+inline void job_range(const std::vector<int64_t>& cost_prefix, int thread, int team, int64_t& begin, int64_t& end) {
+    const int64_t total = cost_prefix.back();
+    auto start = [&](int t) {  // the first job whose preceding cost reaches t / team of the total
+        if (t >= team) return int64_t(cost_prefix.size()) - 1;
+        return int64_t(std::lower_bound(cost_prefix.begin(), cost_prefix.end() - 1, (total * t + team - 1) / team) -
+                       cost_prefix.begin());
+    };
+    begin = start(thread), end = start(thread + 1);
+}
+
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
                    const int64_t* off, const int32_t* id, const int32_t* boxes, const scalar_t* transmittance,
                    const int32_t* last_in, const scalar_t* grad_leading, const scalar_t* grad_last,
                    const scalar_t* grad_alpha, int64_t C, int64_t N,
-                   int64_t D, const Grid& grid, scalar_t* g_mean, scalar_t* g_conic, scalar_t* g_opac,
-                   scalar_t* g_value) {
-    const int64_t n_tiles = grid.n_tiles();
-    const int threads = std::max(1, at::get_num_threads());
+                   int64_t D, const Grid& grid, bool deterministic, scalar_t* g_mean, scalar_t* g_conic,
+                   scalar_t* g_opac, scalar_t* g_value) {
+    const int64_t n_tiles = grid.n_tiles(), n_jobs = C * n_tiles;
     const int64_t per_copy = C * N * (6 + D);
-    const bool private_copies =
-        threads > 1 && int64_t(threads - 1) * per_copy * int64_t(sizeof(scalar_t)) <= kMaxPrivateGradientBytes;
+    const int64_t copy_bytes = std::max<int64_t>(per_copy * int64_t(sizeof(scalar_t)), 1);
+    int threads = std::max(1, at::get_num_threads());
+    // Deterministic: every thread but the first sums into a private copy (the copies are added in thread order), so
+    // only as many threads run as copies fit in the budget. Otherwise the threads share the tiles dynamically, with
+    // atomics instead of copies past the budget.
+    if (deterministic) threads = int(std::min<int64_t>(threads, 1 + kMaxPrivateGradientBytes / copy_bytes));
+    const bool private_copies = threads > 1 && int64_t(threads - 1) * copy_bytes <= kMaxPrivateGradientBytes;
     std::vector<std::vector<scalar_t>> copies(private_copies ? threads - 1 : 0);
+    std::vector<int64_t> cost_prefix;
+    if (deterministic) {
+        cost_prefix.assign(n_jobs + 1, 0);
+#pragma omp parallel for schedule(static) num_threads(threads)
+        for (int64_t job = 0; job < n_jobs; ++job) {
+            const int64_t c = job / n_tiles, t = job % n_tiles;
+            const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
+            const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
+            int32_t max_last = 0;
+            for (int64_t y = y0; y < y1; ++y)
+                for (int64_t x = x0; x < x1; ++x) max_last = std::max(max_last, last_in[(c * grid.height + y) * grid.width + x]);
+            cost_prefix[job + 1] = 1 + max_last;
+        }
+        for (int64_t job = 0; job < n_jobs; ++job) cost_prefix[job + 1] += cost_prefix[job];
+    }
 #pragma omp parallel num_threads(threads)
     {
         const int thread = omp_get_thread_num();
@@ -396,8 +430,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
         alignas(64) int32_t geometric[kChunk];
         alignas(64) scalar_t lane_gmx[kChunk], lane_gmy[kChunk], lane_ga[kChunk], lane_gb[kChunk], lane_gc[kChunk],
             lane_go[kChunk];
-#pragma omp for schedule(dynamic, 1)
-        for (int64_t job = 0; job < C * n_tiles; ++job) {
+        auto backward_tile = [&](int64_t job) {
             const int64_t c = job / n_tiles, t = job % n_tiles;
             const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
@@ -522,10 +555,19 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     sink.add(sink.value + i * D + d, sum);
                 }
             }
+        };
+        if (deterministic) {
+            int64_t begin, end;
+            job_range(cost_prefix, thread, omp_get_num_threads(), begin, end);
+            for (int64_t job = begin; job < end; ++job) backward_tile(job);
+        } else {
+#pragma omp for schedule(dynamic, 1)
+            for (int64_t job = 0; job < n_jobs; ++job) backward_tile(job);
         }
     }
     const int64_t CN = C * N;
     for (const std::vector<scalar_t>& copy : copies) {
+        if (copy.empty()) continue;  // OpenMP gave the region fewer threads than asked for
         const scalar_t* src = copy.data();
 #pragma omp parallel for num_threads(threads) schedule(static)
         for (int64_t e = 0; e < per_copy; ++e) {
@@ -542,8 +584,8 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
                                               torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
                                               torch::Tensor boxes, torch::Tensor transmittance, torch::Tensor last,
                                               torch::Tensor grad_leading, torch::Tensor grad_last,
-                                              torch::Tensor grad_alpha, int64_t width,
-                                              int64_t height) {
+                                              torch::Tensor grad_alpha, int64_t width, int64_t height,
+                                              bool deterministic) {
     const Grid grid = make_grid(width, height);
     const int64_t C = means2d.size(0), N = means2d.size(1), D = values.size(2);
     means2d = means2d.contiguous(), conics = conics.contiguous(), opacities = opacities.contiguous();
@@ -560,7 +602,7 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
                                 values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                 boxes.data_ptr<int32_t>(), transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
                                 grad_leading.data_ptr<scalar_t>(), grad_last.data_ptr<scalar_t>(),
-                                grad_alpha.data_ptr<scalar_t>(), C, N, D, grid,
+                                grad_alpha.data_ptr<scalar_t>(), C, N, D, grid, deterministic,
                                 g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
                                 g_value.data_ptr<scalar_t>());
     });
