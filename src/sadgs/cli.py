@@ -158,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(_usage())
         raise SystemExit(0 if argv else 2)
     name, rest = argv[0], argv[1:]
-    warnings.showwarning = _show_warning
+    previous, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         if name not in COMMANDS:
             raise SadgsError(f"unknown command {name!r} (available: {', '.join(COMMANDS)})")
@@ -185,4 +185,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"sadgs: error: {where}: {exc.strerror} (free disk space or pass another --out; "
               "rerun to continue, nothing unfinished is marked complete)", file=sys.stderr)
         raise SystemExit(2) from None
+    finally:
+        warnings.showwarning = previous
     raise SystemExit(int(code or 0))

@@ -105,7 +105,7 @@ def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, *, labels: Option
 
         load_ply(cfg.geometry.from_ply)
     if not run.is_complete("priors"):
-        cfg = dataclasses.replace(cfg, priors=preflight_priors(cfg.priors, scene))
+        cfg = dataclasses.replace(cfg, priors=preflight_priors(cfg.priors, scene, cfg.text_encoder))
     if labels is not None:
         check_labels(protocol, Path(labels), scene, frames)
     if not run.is_complete("semantic"):
