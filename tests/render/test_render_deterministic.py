@@ -1,6 +1,6 @@
-"""Run-to-run determinism: `set_deterministic(True)` makes the `cpu` backward sum in a fixed order. Several
-threads sum the gradients of the same Gaussians, so the scenes overlap heavily and the tests run with more than
-one thread."""
+"""Run-to-run determinism: `set_deterministic(True)` makes the `cpu` backward sum in a fixed order, and the
+`torch` backend is deterministic either way. Several threads sum the gradients of the same Gaussians, so the
+scenes overlap heavily and the tests run with more than one thread."""
 
 from __future__ import annotations
 
@@ -78,3 +78,7 @@ def test_cpu_deterministic_backward_matches_torch(deterministic_mode, n_threads,
     for key in ref:
         assert_agrees(got[key], ref[key], key)
 
+
+def test_torch_backward_is_bit_identical(threads):
+    scene = hostile_scene(n=600, width=32, height=24)
+    assert_bit_identical([gradients("torch", scene) for _ in range(3)])

@@ -5,6 +5,9 @@ then processed in chunks (a few million pixel–Gaussian entries at a time) so m
 pairs, never by H·W·N. Blending follows gsplat's classic kernel: alpha = min(0.999, o·exp(−σ)) at pixel
 centres, fragments with alpha < 1/255 (or σ < 0) skipped, and a pixel stops at the first fragment whose
 T·(1−alpha) would be ≤ 1e-4 (that fragment is not blended). Autograd provides the backward.
+Gaussian data is gathered with `index_select`, whose backward (`index_add_`) sums in index order, so the
+gradients are the same run to run: the backward of `x[ids]` (`index_put_` with accumulation) adds float32 from
+several threads with atomics.
 """
 
 from __future__ import annotations
@@ -17,6 +20,11 @@ TILE_SIZE = 16
 TRANSMITTANCE_MIN = 1e-4
 CHUNK_ENTRIES = 1 << 22
 """Pixel × Gaussian entries evaluated per chunk of tiles (bounds the size of each temporary)."""
+
+
+def gather(rows: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+    """`rows[ids]` with a deterministic backward (see the module docstring)."""
+    return rows.index_select(0, ids.reshape(-1)).reshape(ids.shape + rows.shape[1:])
 
 
 def tile_pairs(
@@ -95,19 +103,19 @@ def composite_camera(
         ids = torch.where(present, gaussian_ids[pair], torch.zeros_like(pair))  # (T, M)
         px = ((tiles % tiles_x) * TILE_SIZE).to(dtype)[:, None] + local_x[None, :]  # (T, 256)
         py = ((tiles // tiles_x) * TILE_SIZE).to(dtype)[:, None] + local_y[None, :]
-        mean = means2d[ids]  # (T, M, 2)
-        conic = conics[ids]  # (T, M, 3)
+        mean = gather(means2d, ids)  # (T, M, 2)
+        conic = gather(conics, ids)  # (T, M, 3)
         dx = mean[:, None, :, 0] - px[:, :, None]  # (T, 256, M)
         dy = mean[:, None, :, 1] - py[:, :, None]
         sigma = 0.5 * (conic[:, None, :, 0] * dx * dx + conic[:, None, :, 2] * dy * dy) + conic[:, None, :, 1] * dx * dy
-        alpha = torch.clamp(opacities[ids][:, None, :] * torch.exp(-sigma), max=0.999)
+        alpha = torch.clamp(gather(opacities, ids)[:, None, :] * torch.exp(-sigma), max=0.999)
         keep = present[:, None, :] & (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
         alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
         after = torch.cumprod(1.0 - alpha, dim=-1)  # T after each fragment
         before = torch.cat([torch.ones_like(after[..., :1]), after[..., :-1]], dim=-1)
         # `after` never increases along a pixel's list, so the blended fragments are exactly those with after > 1e-4.
         weights = torch.where(after.detach() > TRANSMITTANCE_MIN, alpha * before, torch.zeros_like(alpha))
-        blended = torch.einsum("tpm,tmd->tpd", weights, values[ids])
+        blended = torch.einsum("tpm,tmd->tpd", weights, gather(values, ids))
         alpha_sum = weights.sum(-1, keepdim=True)
         tile_outputs.append(torch.cat([blended, alpha_sum], dim=-1))
         tile_index.append(tiles)
