@@ -22,6 +22,8 @@ from typing import Any, Optional
 
 import torch
 
+from . import projection
+from .backend import Composite
 from .determinism import deterministic
 from .projection import LOWPASS_EPS2D, Projection
 
@@ -123,8 +125,10 @@ class _Project(torch.autograd.Function):
 def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
             viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, near_plane: float = 0.01,
             far_plane: float = 1e10, eps2d: float = LOWPASS_EPS2D) -> Projection:
-    """`projection.project` in the native extension with a hand-written backward (to means, quats, scales;
-    not to the cameras, so it is only used when `viewmats` and `Ks` need no gradient)."""
+    """`projection.project` in the native extension with a hand-written backward (to means, quats, scales).
+    It has no gradient to the cameras, so when `viewmats` or `Ks` need one the reference projection runs."""
+    if viewmats.requires_grad or Ks.requires_grad:
+        return projection.project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
     means2d, conics, depths, radii = _Project.apply(
         means, quats, scales, opacities, viewmats, Ks, int(width), int(height), float(near_plane), float(far_plane), float(eps2d)
     )
@@ -174,11 +178,11 @@ def composite(
     depths: torch.Tensor,
     width: int,
     height: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Inputs (C, N, ·) on the CPU, D ≥ 1 channels; outputs the blended values without background, split as
-    (C, H, W, D − 1) and the last channel (C, H, W, 1), and the alpha (C, H, W, 1). The backward sums in a
-    fixed order when `sadgs.render.deterministic()` was on at this call."""
-    return _Composite.apply(means2d, conics, opacities, values, radii, depths, int(width), int(height))
+) -> Composite:
+    """Inputs (C, N, ·) on the CPU; the depths are blended as one more channel of the values. The backward
+    sums in a fixed order when `sadgs.render.deterministic()` was on at this call."""
+    with_depth = torch.cat([values, depths[..., None]], dim=-1)
+    return Composite(*_Composite.apply(means2d, conics, opacities, with_depth, radii, depths, int(width), int(height)))
 
 
 def blended_pairs(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, radii: torch.Tensor,

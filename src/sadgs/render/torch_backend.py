@@ -5,21 +5,24 @@ then processed in chunks (a few million pixel–Gaussian entries at a time) so m
 pairs, never by H·W·N. Blending follows gsplat's classic kernel: alpha = min(0.999, o·exp(−σ)) at pixel
 centres, fragments with alpha < 1/255 (or σ < 0) skipped, and a pixel stops at the first fragment whose
 T·(1−alpha) would be ≤ 1e-4 (that fragment is not blended). Autograd provides the backward.
-Gaussian data is gathered with `index_select`, whose backward (`index_add_`) sums in index order, so the
-gradients are the same run to run: the backward of `x[ids]` (`index_put_` with accumulation) adds float32 from
-several threads with atomics.
+Its projection is the reference `projection.project`. Gaussian data is gathered with `index_select`, whose
+backward (`index_add_`) sums in index order, so the gradients are the same run to run: the backward of `x[ids]`
+(`index_put_` with accumulation) adds float32 from several threads with atomics.
 """
 
 from __future__ import annotations
 
 import torch
 
-from .projection import ALPHA_THRESHOLD, tile_ranges
+from .backend import Composite
+from .projection import ALPHA_THRESHOLD, project, tile_ranges
 
 TILE_SIZE = 16
 TRANSMITTANCE_MIN = 1e-4
 CHUNK_ENTRIES = 1 << 22
 """Pixel × Gaussian entries evaluated per chunk of tiles (bounds the size of each temporary)."""
+
+__all__ = ["TILE_SIZE", "composite", "project", "tile_pairs"]
 
 
 def gather(rows: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
@@ -138,13 +141,15 @@ def composite(
     depths: torch.Tensor,
     width: int,
     height: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """All cameras: inputs (C, N, ·), outputs (C, H, W, D) and (C, H, W, 1)."""
-    colors, alphas = [], []
+) -> Composite:
+    """All cameras: inputs (C, N, ·); the depths are blended as one more channel of the values."""
+    blended, alphas = [], []
+    with_depth = torch.cat([values, depths[..., None]], dim=-1)
     for cam in range(means2d.shape[0]):
         color, alpha = composite_camera(
-            means2d[cam], conics[cam], opacities[cam], values[cam], radii[cam], depths[cam], width, height
+            means2d[cam], conics[cam], opacities[cam], with_depth[cam], radii[cam], depths[cam], width, height
         )
-        colors.append(color)
+        blended.append(color)
         alphas.append(alpha)
-    return torch.stack(colors), torch.stack(alphas)
+    rendered = torch.stack(blended)
+    return Composite(rendered[..., :-1], rendered[..., -1:], torch.stack(alphas))
