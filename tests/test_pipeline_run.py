@@ -1,136 +1,301 @@
-"""`sadgs run`: stage order, skipping complete stages, resuming interrupted ones, redoing incomplete ones, bad input.
+"""`sadgs run`: stage order, skipping complete stages, resuming interrupted ones, redoing incomplete ones, the
+recorded config of complete stages, bad input — with the real stages on a toy synthetic scene.
 
-The stage entry points are replaced by recorders that write one output each (the stages have their own tests);
-the evaluation step runs for real on a run folder whose semantic field is known."""
+Nothing of the pipeline is replaced: geometry, priors (the scene's own simulated tracker masks and
+descriptions, found by the `auto` specs) and semantic train for real at 10 iterations on a 40×30 capture of
+10 views; an interruption is a KeyboardInterrupt raised by the stages' own `on_step` hook, which leaves the
+stage `interrupted` with its real checkpoint. One complete run is made per module and copied by the tests
+that change it. The evaluation and query steps run on a hand-built run whose answers are known."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
 import pytest
+import torch
+import yaml
 
 sys.path.insert(0, str(Path(__file__).parent / "evaluation"))
 from pipeline_eval_run import make_semantic_run, write_labels, write_scene  # noqa: E402
 
-from sadgs.config import demo_preset  # noqa: E402
+from sadgs.config import PipelineConfig, RuntimeConfig, demo_preset  # noqa: E402
 from sadgs.errors import SadgsError  # noqa: E402
-from sadgs.pipeline.run import run_pipeline  # noqa: E402
-from sadgs.runs import RunFolder  # noqa: E402
+from sadgs.pipeline.run import check_free_disk, run_pipeline  # noqa: E402
+from sadgs.runs import RUN_FORMAT, RunFolder  # noqa: E402
+from sadgs.runtime import start_runtime  # noqa: E402
+
+ITERATIONS = 10
+STAGES = ["geometry", "priors", "semantic"]
 
 
-@pytest.fixture
-def recorded(monkeypatch):
-    """Replace geometry, priors and semantic by recorders; returns the list of (stage, resume) calls."""
-    calls: list[tuple[str, bool]] = []
-
-    def stage(run: RunFolder, name: str, resume: bool) -> None:
-        calls.append((name, resume))
-        with run.stage(name) as rec:
-            out = run.stage_dir(name) / "output.txt"
-            out.write_text(name)
-            rec.output(out)
-
-    def fake_geometry(data, out, data_cfg, cfg, *, resume=False, preset_name="paper", progress=True, **_):
-        run = RunFolder(out)
-        run.set_data(data)
-        stage(run, "geometry", resume)
-
-    def fake_priors(scene_path, run, cfg):
-        stage(run, "priors", False)
-
-    def fake_semantic(run_dir, semantic, *, resume=False, progress=True, **_):
-        stage(RunFolder(run_dir), "semantic", resume)
-
-    monkeypatch.setattr("sadgs.geometry.stage.run_geometry", fake_geometry)
-    monkeypatch.setattr("sadgs.priors.stage.run_priors", fake_priors)
-    monkeypatch.setattr("sadgs.semantic.stage.run_semantic", fake_semantic)
-    monkeypatch.setattr("sadgs.priors.stage.check_specs", lambda cfg: None)
-    return calls
+def tiny_config() -> PipelineConfig:
+    """The demo preset (deterministic runtime) at 10 geometry and 10 semantic iterations."""
+    cfg = demo_preset()
+    return dataclasses.replace(
+        cfg,
+        geometry=dataclasses.replace(cfg.geometry, iterations=ITERATIONS),
+        semantic=dataclasses.replace(cfg.semantic, iterations=ITERATIONS),
+    )
 
 
-def test_runs_stages_in_order_then_skips_them(tmp_path, recorded, capsys):
-    scene = write_scene(tmp_path)
-    ran = run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False)
-    assert recorded == [("geometry", False), ("priors", False), ("semantic", False)]
-    assert list(ran) == ["geometry", "priors", "semantic"]
-    assert run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False) == {}
-    assert len(recorded) == 3
-    out = capsys.readouterr().out
-    assert "[3/3] semantic: complete, skipped" in out
-    assert (tmp_path / "run" / "report.md").is_file()
-    assert set(json.loads((tmp_path / "run" / "report.json").read_text())["stages"]) == {"geometry", "priors", "semantic"}
+@pytest.fixture(scope="module")
+def toy_scene(tmp_path_factory) -> Path:
+    """A `sadgs synth` scene at 40×30, 10 views: images, sparse points, object_mask/ and descriptions.json."""
+    from sadgs.scene.synthetic import DEFAULT_SPEC, generate_scene, load_spec
+
+    root = tmp_path_factory.mktemp("toy_scene")
+    spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
+    spec["image"].update(width=40, height=30, supersample=1)
+    spec["orbit"]["views"] = 10
+    spec["sparse"]["points"] = 400
+    spec.setdefault("tracker", {}).setdefault("reentry", {})["enabled"] = False
+    spec_path = root / "toy.yaml"
+    spec_path.write_text(yaml.safe_dump(spec))
+    generate_scene(load_spec(spec_path), 0, root / "scene", spec_path=spec_path, overwrite=True, progress=False)
+    return root / "scene"
 
 
-def test_interrupted_stage_resumes_from_its_checkpoint(tmp_path, recorded):
-    scene = write_scene(tmp_path)
+@pytest.fixture(scope="module")
+def complete(tmp_path_factory, toy_scene) -> tuple[Path, dict[str, float], str]:
+    """One uninterrupted run of every stage: (run folder, what run_pipeline returned, what it printed)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("complete") / "run"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        ran = run_pipeline(toy_scene, out, tiny_config(), progress=False)
+    return out, ran, printed.getvalue()
+
+
+def copy_of(complete_run: Path, tmp_path: Path) -> RunFolder:
+    """A copy of the complete run (its outputs are recorded relative to the run folder, its scene absolutely)."""
+    shutil.copytree(complete_run, tmp_path / "run", symlinks=True)
+    return RunFolder(tmp_path / "run")
+
+
+def said(capsys) -> list[str]:
+    """The `sadgs run:` lines printed since the last call."""
+    return [line for line in capsys.readouterr().out.splitlines() if line.startswith("sadgs run:")]
+
+
+def test_runs_the_real_stages_in_order_then_skips_them(complete, toy_scene, capsys):
+    out, ran, printed = complete
+    assert list(ran) == STAGES and all(seconds > 0 for seconds in ran.values())
+    lines = [line for line in printed.splitlines() if line.startswith("sadgs run:")]
+    assert lines[0].startswith("sadgs run: device cpu") and lines[0].endswith("deterministic")
+    assert [line.split(": ", 1)[1] for line in lines[1::2]] == ["[1/3] geometry: running", "[2/3] priors: running",
+                                                                 "[3/3] semantic: running"]
+    run = RunFolder(out)
+    stages = run.manifest()["stages"]
+    assert all(run.is_complete(name) for name in STAGES)
+    assert stages["geometry"]["finished"] <= stages["priors"]["started"] <= stages["priors"]["finished"] <= stages["semantic"]["started"]
+    assert stages["geometry"]["metrics"]["iterations"] == ITERATIONS
+    assert json.loads((out / "semantic" / "metrics.json").read_text())["iterations"] == ITERATIONS
+    assert run.data_path() == toy_scene.resolve()
+    # config.json: the format, the preset, and the priors' `auto` specs resolved to the capture's own files
+    recorded = json.loads(run.config_path.read_text())
+    assert recorded["run_format"] == RUN_FORMAT and recorded["preset"] == "demo"
+    assert recorded["priors"]["masks"] == f"import-gg:{toy_scene.resolve() / 'object_mask'}"
+    assert recorded["priors"]["describer"] == f"file:{toy_scene.resolve() / 'descriptions.json'}"
+    assert run.load_config().runtime.deterministic
+    assert (out / "report.md").read_text().startswith("# sadgs run: run")
+    assert set(json.loads((out / "report.json").read_text())["stages"]) == set(STAGES)
+
+    manifest = run.config_path.read_text(), run.manifest_path.read_text()
+    assert run_pipeline(toy_scene, out, tiny_config(), progress=False) == {}
+    assert [line.split(": ", 1)[1] for line in said(capsys)[1:]] == [
+        "[1/3] geometry: complete, skipped", "[2/3] priors: complete, skipped", "[3/3] semantic: complete, skipped"]
+    assert (run.config_path.read_text(), run.manifest_path.read_text()) == manifest
+
+
+def test_interrupted_stages_resume_from_their_checkpoints(complete, toy_scene, tmp_path, capsys):
+    """Geometry and then semantic interrupted halfway by their `on_step` hook; `sadgs run` continues each from
+    its checkpoint, and with the deterministic runtime the result is the uninterrupted run's."""
+    from sadgs.geometry.stage import run_geometry
+    from sadgs.semantic.stage import run_semantic
+
+    reference = complete[0]
+    cfg = tiny_config()
+    runtime = start_runtime(cfg.runtime)
     run = RunFolder(tmp_path / "run")
-    run_pipeline(scene, run.root, demo_preset(), progress=False, stop_after="priors")
-    assert [c[0] for c in recorded] == ["geometry", "priors"]
-    run.mark("semantic", "interrupted")
-    (run.stage_dir("semantic") / "checkpoint.pt").write_bytes(b"checkpoint")
-    run_pipeline(scene, run.root, demo_preset(), progress=False)
-    assert recorded[-1] == ("semantic", True)
+
+    def stop_at(step: int):
+        def hook(current: int) -> None:
+            if current == step:
+                raise KeyboardInterrupt
+
+        return hook
+
+    with pytest.raises(KeyboardInterrupt):
+        run_geometry(toy_scene, run.root, cfg, runtime, on_step=stop_at(4), progress=False)
+    assert run.stage_status("geometry") == "interrupted"
+    assert torch.load(run.root / "geometry" / "checkpoint.pt", weights_only=True)["step"] == 4
+    capsys.readouterr()
+    assert list(run_pipeline(toy_scene, run.root, cfg, progress=False, stop_after="priors")) == ["geometry", "priors"]
+    steps = [line.split(": ", 1)[1] for line in said(capsys)[1:]]
+    assert [step.split(" in ")[0] for step in steps] == [
+        "[1/3] geometry: resuming", "[1/3] geometry: done", "[2/3] priors: running", "[2/3] priors: done"]
+    resumed = torch.load(run.root / "geometry" / "checkpoint.pt", weights_only=True)
+    straight = torch.load(reference / "geometry" / "checkpoint.pt", weights_only=True)
+    assert resumed["step"] == straight["step"] == ITERATIONS
+    for key, value in straight["params"].items():
+        torch.testing.assert_close(resumed["params"][key], value, atol=1e-5, rtol=1e-5)
+    assert run.stage_status("semantic") is None
+
+    with pytest.raises(KeyboardInterrupt):
+        run_semantic(run.root, cfg.semantic, runtime, on_step=stop_at(4), progress=False)
+    assert run.stage_status("semantic") == "interrupted" and (run.root / "semantic" / "checkpoint.pt").is_file()
+    capsys.readouterr()
+    assert list(run_pipeline(toy_scene, run.root, cfg, progress=False)) == ["semantic"]
+    assert "sadgs run: [3/3] semantic: resuming" in said(capsys)
+    assert run.is_complete("semantic")
+    assert (run.root / "semantic" / "loss.csv").read_text() == (reference / "semantic" / "loss.csv").read_text()
 
 
-def test_a_stage_whose_output_vanished_is_redone(tmp_path, recorded):
-    scene = write_scene(tmp_path)
-    run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False)
-    (tmp_path / "run" / "priors" / "output.txt").unlink()
-    run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False)
-    assert [c[0] for c in recorded] == ["geometry", "priors", "semantic", "priors"]
+def test_an_incomplete_stage_is_redone(complete, toy_scene, tmp_path, capsys):
+    run = copy_of(complete[0], tmp_path)
+    (run.root / "priors" / "anchors.safetensors").unlink()  # an output vanished: the stage is not complete
+    assert not run.is_complete("priors")
+    assert list(run_pipeline(toy_scene, run.root, tiny_config(), progress=False)) == ["priors"]
+    assert "sadgs run: [2/3] priors: running" in said(capsys)
+    assert run.is_complete("priors") and (run.root / "priors" / "anchors.safetensors").is_file()
+
+    # a failed stage starts over even though its checkpoint is there (only running/interrupted ones resume)
+    run.mark("semantic", "failed")
+    assert (run.root / "semantic" / "checkpoint.pt").is_file()
+    assert list(run_pipeline(toy_scene, run.root, tiny_config(), progress=False)) == ["semantic"]
+    assert "sadgs run: [3/3] semantic: running" in said(capsys)
+    # an interrupted stage without its checkpoint cannot resume: it is redone from the start
+    run.mark("geometry", "interrupted")
+    (run.root / "geometry" / "checkpoint.pt").unlink()
+    assert list(run_pipeline(toy_scene, run.root, tiny_config(), progress=False, stop_after="geometry")) == ["geometry"]
+    assert "sadgs run: [1/3] geometry: running" in said(capsys)
+    assert run.is_complete("geometry")
+    assert torch.load(run.root / "geometry" / "checkpoint.pt", weights_only=True)["step"] == ITERATIONS
 
 
-def test_complete_stages_keep_their_recorded_config(tmp_path, recorded):
-    scene = write_scene(tmp_path)
-    run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False)
-    changed = demo_preset()
+def test_complete_stages_keep_their_recorded_config(complete, toy_scene, tmp_path):
+    run = copy_of(complete[0], tmp_path)
+    changed = tiny_config()
     changed.semantic.iterations = 7
-    changed.data.downscale = 4
-    run_pipeline(scene, tmp_path / "run", changed, progress=False)
-    saved = RunFolder(tmp_path / "run").load_config()
-    assert saved.semantic.iterations == demo_preset().semantic.iterations
-    assert saved.data.downscale == 1
+    changed.data.downscale = 2
+    changed.priors.views_per_track = 3
+    changed.decoding.temperature = 0.5
+    assert run_pipeline(toy_scene, run.root, changed, progress=False) == {}
+    saved = run.load_config()
+    assert saved.semantic.iterations == ITERATIONS and saved.data.downscale == 1
+    assert saved.priors == RunFolder(complete[0]).load_config().priors
+    assert saved.decoding.temperature == 0.5  # no stage was made with the decoding section
+
+    # once the semantic stage is incomplete, the new semantic section applies; geometry's data stays
+    (run.root / "semantic" / "point_cloud.ply").unlink()
+    assert list(run_pipeline(toy_scene, run.root, changed, progress=False)) == ["semantic"]
+    assert json.loads((run.root / "semantic" / "metrics.json").read_text())["iterations"] == 7
+    saved = run.load_config()
+    assert saved.semantic.iterations == 7 and saved.data.downscale == 1
 
 
-def test_bad_input_fails_before_any_stage(tmp_path, recorded):
-    scene = write_scene(tmp_path)
-    with pytest.raises(SadgsError, match="scene folder not found"):
-        run_pipeline(tmp_path / "nowhere", tmp_path / "run", demo_preset(), progress=False)
-    with pytest.raises(SadgsError, match="labels folder not found"):
-        run_pipeline(scene, tmp_path / "run", demo_preset(), labels=tmp_path / "no_labels", progress=False)
-    with pytest.raises(SadgsError, match="unknown protocol"):
-        run_pipeline(scene, tmp_path / "run", demo_preset(), labels=tmp_path, protocol="nope", progress=False)
-    assert recorded == []
-    run_pipeline(scene, tmp_path / "run", demo_preset(), progress=False)
-    other = write_scene(tmp_path / "other")
+def labels_of_another_scene(folder: Path) -> Path:
+    """LERF-OVS labels of a frame the toy scene does not have."""
+    write_labels(folder)
+    label = json.loads((folder / "frame_00001.json").read_text())
+    label["info"]["name"] = "frame_00099.jpg"
+    for path in folder.glob("*.json"):
+        path.unlink()
+    (folder / "frame_00099.json").write_text(json.dumps(label))
+    return folder
+
+
+def test_bad_input_fails_before_any_stage(complete, toy_scene, tmp_path):
+    out = tmp_path / "run"
+    cfg = tiny_config()
+    labels = toy_scene / "label"
+    cases = [
+        ((tmp_path / "nowhere", out, cfg), {}, "scene folder not found"),
+        ((toy_scene, out, cfg), {"labels": tmp_path / "no_labels"}, "labels folder not found"),
+        ((toy_scene, out, cfg), {"labels": labels, "protocol": "nope"}, "unknown protocol"),
+        ((toy_scene, out, cfg), {"queries": ("red mug", "  ")}, "empty query"),
+        ((toy_scene, out, dataclasses.replace(cfg, runtime=RuntimeConfig(device="tpu"))), {}, "not a device"),
+        ((toy_scene, out, dataclasses.replace(cfg, runtime=RuntimeConfig(device="cpu", backend="gsplat"))), {},
+         "gsplat renders on CUDA only"),
+        ((toy_scene, out, dataclasses.replace(cfg, priors=dataclasses.replace(cfg.priors, masks="sam2:/nowhere/sam2.pt"))),
+         {}, "/nowhere/sam2.pt"),
+        ((toy_scene, out, dataclasses.replace(cfg, priors=dataclasses.replace(cfg.priors, describer="file:/nowhere.json"))),
+         {}, "/nowhere.json"),
+        ((write_scene(tmp_path / "bare"), out, cfg), {}, "no tracked masks in the capture"),
+        ((toy_scene, out, cfg), {"labels": labels_of_another_scene(tmp_path / "other_labels")},
+         "labels frame index 99 but the scene has 10 cameras"),
+    ]
+    for args, kwargs, message in cases:
+        with pytest.raises(SadgsError, match=message):
+            run_pipeline(*args, progress=False, **kwargs)
+        assert not (out / "config.json").exists() and not (out / "manifest.json").exists(), message
+    with pytest.raises(SadgsError, match="GiB free on its disk"):
+        check_free_disk(RunFolder(out), 1 << 60)
     with pytest.raises(SadgsError, match="this run was made from"):
-        run_pipeline(other, tmp_path / "run", demo_preset(), progress=False)
+        run_pipeline(write_scene(tmp_path / "other"), complete[0], cfg, progress=False)
 
 
-def test_eval_step_runs_once_per_labels_and_frames(tmp_path, minilm_encoder):
+def test_eval_and_query_steps_run_once_per_settings(tmp_path, minilm_encoder, capsys):
     run_dir = make_semantic_run(tmp_path, minilm_encoder)
     labels = write_labels(tmp_path / "labels")
     scene = tmp_path / "scene"
-    ran = run_pipeline(scene, run_dir, demo_preset(), labels=labels, progress=False)
-    assert list(ran) == ["eval-lerf-ovs"]
-    assert json.loads((run_dir / "report.json").read_text())["semantic"]["loc_acc"] == 1.0
-    assert run_pipeline(scene, run_dir, demo_preset(), labels=labels, progress=False) == {}
+    ran = run_pipeline(scene, run_dir, demo_preset(), labels=labels, queries=("red mug",), progress=False)
+    assert list(ran) == ["query", "eval-lerf-ovs"]
+    numbers = json.loads((run_dir / "report.json").read_text())
+    assert numbers["semantic"]["loc_acc"] == 1.0
+    assert json.loads((RunFolder(run_dir).query_dir("red mug") / "query.json").read_text())["temperature"] == 1.0
+    assert run_pipeline(scene, run_dir, demo_preset(), labels=labels, queries=("red mug",), progress=False) == {}
     assert list(run_pipeline(scene, run_dir, demo_preset(), labels=labels, frames="test", progress=False)) == ["eval-lerf-ovs"]
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["summary"]["frames"] == 1
+    hotter = demo_preset()
+    hotter.decoding.temperature = 0.5
+    ran = run_pipeline(scene, run_dir, hotter, labels=labels, frames="test", queries=("red mug",), progress=False)
+    assert list(ran) == ["query", "eval-lerf-ovs"]  # a new temperature redoes both
+    assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["temperature"] == 0.5
+    assert list(run_pipeline(scene, run_dir, hotter, labels=labels, frames="test", queries=("green plant",),
+                             progress=False)) == ["query"]
 
 
-def test_demo_and_bench_commands_default_to_the_demo_preset():
-    from sadgs.cli import _default_instance, _default_preset, _preset_from_argv
-    from sadgs.config import paper_preset, preset
+def test_run_command_continues_a_run_from_its_recorded_config(complete, toy_scene, tmp_path, capsys):
+    from sadgs.cli import main, parse_command
+    from sadgs.pipeline.run import RunCommand
+
+    run = copy_of(complete[0], tmp_path)
+    command, started = parse_command("run", RunCommand, [str(toy_scene), "--out", str(run.root)])
+    assert started is not None and started[0] == run.root
+    assert command.preset == "demo" and command.semantic.iterations == command.geometry.iterations == ITERATIONS
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", str(toy_scene), "--out", str(run.root)])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "[3/3] semantic: complete, skipped" in out and f"report: {run.root / 'report.md'}" in out
+    assert "overrides" not in run.manifest()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", str(toy_scene), "--out", str(run.root), "--preset", "paper"])
+    assert exit_info.value.code == 2
+    assert "made with --preset demo, not paper" in capsys.readouterr().err
+
+
+def test_demo_and_bench_commands_default_to_the_demo_preset(tmp_path):
+    from sadgs.cli import _default_preset, _preset_from_argv, parse_command
+    from sadgs.config import paper_preset
     from sadgs.pipeline.bench import BenchCommand
     from sadgs.pipeline.demo import DemoCommand
     from sadgs.pipeline.run import RunCommand
 
     assert _default_preset(DemoCommand) == _default_preset(BenchCommand) == "demo"
     assert _default_preset(RunCommand) == "paper"
-    demo = _default_instance(DemoCommand, preset(_preset_from_argv([], _default_preset(DemoCommand))))
+    assert _preset_from_argv(["--out", "x"]) is None and _preset_from_argv(["--preset=paper"]) == "paper"
+    demo, started = parse_command("demo", DemoCommand, ["--out", str(tmp_path / "demo")])
+    assert started is None and demo.preset == "demo" and demo.runtime.deterministic
     assert demo.geometry == demo_preset().geometry and demo.semantic == demo_preset().semantic
-    paper = _default_instance(DemoCommand, preset(_preset_from_argv(["--preset", "paper"], "demo")))
-    assert paper.semantic.iterations == paper_preset().semantic.iterations
+    paper, _ = parse_command("demo", DemoCommand, ["--out", str(tmp_path / "demo"), "--preset", "paper"])
+    assert paper.semantic.iterations == paper_preset().semantic.iterations and not paper.runtime.deterministic
+    bench, _ = parse_command("bench", BenchCommand, ["synthetic", "--out", str(tmp_path / "bench")])
+    assert bench.preset == "demo" and bench.semantic == demo_preset().semantic
