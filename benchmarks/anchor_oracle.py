@@ -10,7 +10,9 @@ perfect field still loses is the text space's own limit: on the demo scene this 
     PYTHONPATH=src python benchmarks/anchor_oracle.py RUN [--frames train] [--temperatures 1.0]
         [--backgrounds canonical-mean background "the floor"]
 
-RUN is a run of a `sadgs synth` scene whose priors stage is complete (e.g. `sadgs demo --out RUN`).
+RUN is a run of a `sadgs synth` scene whose priors stage is complete (e.g. `sadgs demo --out RUN`). The maps
+are decoded against the run's recorded canonical phrases, at its recorded temperature unless --temperatures
+says otherwise.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 
@@ -25,30 +28,31 @@ CANONICAL_MEAN = "canonical-mean"
 
 
 def main() -> None:
-    from sadgs.config import QueryConfig, TextEncoderConfig
+    from sadgs.config import TextEncoderConfig
     from sadgs.errors import input_error
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
-    from sadgs.evaluation.run_eval import frames_to_cameras
+    from sadgs.evaluation.run_eval import ProtocolName, frames_to_cameras
     from sadgs.io import read_json
     from sadgs.priors.anchors import load_anchors, unit_vector
     from sadgs.priors.text_encoders import get_text_encoder
-    from sadgs.query.field import text_cache_dir
     from sadgs.query.relevancy import relevancy
-    from sadgs.runs import RunFolder
+    from sadgs.runs import RunFolder, text_cache_dir
     from sadgs.scene import load_scene
     from sadgs.semantic.stage import background_target
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path)
     parser.add_argument("--frames", choices=("all", "train", "test"), default="train")
-    parser.add_argument("--temperatures", type=float, nargs="+", default=[1.0])
+    parser.add_argument("--temperatures", type=float, nargs="+", default=None,
+                        help="decoding temperatures T (default: the run's recorded --decoding.temperature)")
     parser.add_argument("--backgrounds", nargs="+", default=[CANONICAL_MEAN, "background"],
                         help=f"background targets: phrases, or {CANONICAL_MEAN!r} for the canonical phrases' mean")
-    parser.add_argument("--protocol", default="lerf-ovs")
+    parser.add_argument("--protocol", default="lerf-ovs", choices=get_args(ProtocolName))
     args = parser.parse_args()
 
     run = RunFolder(args.run)
     cfg = run.load_config()
+    temperatures = args.temperatures or [cfg.decoding.temperature]
     data = run.data_path()
     anchors = load_anchors(run.root / "priors")
     tracks_path = data / "ground_truth" / "tracks.json"
@@ -67,7 +71,7 @@ def main() -> None:
                                               args.frames, label_dir)]
     categories = sorted({c for f in frames for c in f.categories})
     encoder = get_text_encoder(TextEncoderConfig(name=anchors.encoder), text_cache_dir(run.root))
-    canonical_phrases = list(QueryConfig().canonical_phrases)
+    canonical_phrases = list(cfg.decoding.canonical_phrases)
     embedded = encoder.encode(categories + canonical_phrases)
     queries, canonical = embedded[: len(categories)], embedded[len(categories) :]
 
@@ -83,7 +87,7 @@ def main() -> None:
     for background in args.backgrounds:
         target = background_target(encoder, canonical_phrases if background == CANONICAL_MEAN else [background])
         table = np.stack([target] + [anchor_of[c] for c in painted])
-        for temperature in args.temperatures:
+        for temperature in temperatures:
             decoded = {c: relevancy(table, q, canonical, temperature) for c, q in zip(categories, queries)}
             maps = {f.name: {c: decoded[c][index_maps[f.name]] for c in categories} for f in frames}
             result = score_frames(protocol, frames, lambda f, c: maps[f.name][c], progress=False)

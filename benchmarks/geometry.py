@@ -4,8 +4,9 @@
 
 Keys: iterations, wall_s (the whole stage: loading, training, evaluation), train_s, it_per_s (training
 only), n_gaussians, psnr, ssim (held-out views), plus cpu_s (process CPU time: on a shared machine the
-steadier figure), the resolution, backend, torch threads and the 1-minute load average before and after.
-Uses the `paper` preset (3DGS defaults) with the given number of iterations.
+steadier figure), the resolution, device, backend, torch threads and the 1-minute load average before and
+after. Uses the `paper` preset (3DGS defaults) with the given number of iterations; --device, --backend and
+--threads are the run's `runtime` section (`sadgs.runtime`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ def main() -> None:
     parser.add_argument("--data", type=Path, required=True, help="scene folder")
     parser.add_argument("--downscale", type=int, default=1)
     parser.add_argument("--iterations", type=int, default=3000)
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "cpu", "gsplat"])
+    parser.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch's default)")
     parser.add_argument("--preset", default="paper", choices=["paper", "demo"])
     parser.add_argument("--out", type=Path, default=None, help="run folder to keep (default: a temporary one)")
     args = parser.parse_args()
@@ -34,16 +37,21 @@ def main() -> None:
 
     from sadgs.config import preset
     from sadgs.geometry.stage import run_geometry
+    from sadgs.runtime import start_runtime
 
     cfg = preset(args.preset)
-    data_cfg = dataclasses.replace(cfg.data, downscale=args.downscale)
-    geometry_cfg = dataclasses.replace(cfg.geometry, iterations=args.iterations, backend=args.backend,
-                                       checkpoint_every=0)
+    cfg = dataclasses.replace(
+        cfg,
+        runtime=dataclasses.replace(cfg.runtime, device=args.device, backend=args.backend, threads=args.threads),
+        data=dataclasses.replace(cfg.data, downscale=args.downscale),
+        geometry=dataclasses.replace(cfg.geometry, iterations=args.iterations, checkpoint_every=0),
+    )
+    runtime = start_runtime(cfg.runtime)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "run"
         start, cpu_start = time.perf_counter(), time.process_time()
-        metrics = run_geometry(args.data, out, data_cfg, geometry_cfg, preset_name=args.preset)
+        metrics = run_geometry(args.data, out, cfg, runtime)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     result = {
         "iterations": metrics["iterations"],
@@ -55,6 +63,7 @@ def main() -> None:
         "psnr": metrics["psnr"],
         "ssim": metrics["ssim"],
         "resolution": metrics["resolution"],
+        "device": metrics["device"],
         "backend": metrics["backend"],
         "torch_threads": torch.get_num_threads(),
         "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
