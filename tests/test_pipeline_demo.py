@@ -66,6 +66,10 @@ def test_demo_writes_report_with_numbers_times_and_figures(demo_dir):
         demo_dir / "scene", demo_preset().data).test_cameras}
     assert len(evaluated["frames"]) == len(held_out) > 0
     report = (demo_dir / "report.md").read_text()
+    assert report.startswith("# sadgs demo: seed_0")
+    recorded = RunFolder(demo_dir).load_config()
+    assert recorded.preset == "demo" and recorded.runtime.deterministic
+    assert recorded.priors.masks == f"import-gg:{(demo_dir / 'scene' / 'object_mask').resolve()}"
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     for figure in ("priors/anchor_similarity.png", "semantic/gsfl.png", "semantic/loss.png", "geometry/training_curve.png"):
         assert figure in links
