@@ -2,17 +2,49 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator, Protocol
 
 import numpy as np
 import torch
 
+from sadgs.gaussians.model import Gaussians
 from sadgs.geometry.images import ImageCache
 from sadgs.geometry.metrics import lpips_scorer, psnr, ssim
-from sadgs.geometry.trainer import GeometryTrainer
 from sadgs.io import atomic_path
-from sadgs.scene.types import Camera
+from sadgs.runtime import Runtime
+from sadgs.scene.types import Camera, Scene
+
+
+class ViewSource(Protocol):
+    """What `evaluate_views` renders from: a `GeometryTrainer` (its current Gaussians) or `FixedGaussians`."""
+
+    scene: Scene
+
+    def render_views(self, cameras: list[Camera]) -> Iterator[torch.Tensor]:
+        """(H, W, 3) renders in [0, 1], one per camera."""
+        ...
+
+
+@dataclass
+class FixedGaussians:
+    """Gaussians that are not trained here (an imported splat), rendered as the trainer renders its test
+    views: every SH band they have, on the configured background, with the runtime's backend."""
+
+    scene: Scene
+    gaussians: Gaussians
+    runtime: Runtime
+    background: tuple[float, float, float]
+
+    @torch.no_grad()
+    def render_views(self, cameras: list[Camera]) -> Iterator[torch.Tensor]:
+        from sadgs.render import render_gaussians
+
+        g = self.gaussians.to(self.runtime.device)
+        for cam in cameras:  # one at a time: the cameras of a capture may differ in size
+            out = render_gaussians(g, [cam], background=self.background, backend=self.runtime.backend)
+            yield out.colors[0].clamp(0, 1)
 
 
 def _save_png(path: Path, image: np.ndarray) -> None:
@@ -26,16 +58,16 @@ def _to_uint8(image: torch.Tensor) -> np.ndarray:
     return (image.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
-def evaluate_views(trainer: GeometryTrainer, cameras: list[Camera], max_cache_gb: float,
+def evaluate_views(source: ViewSource, cameras: list[Camera], max_cache_gb: float,
                    renders_dir: Path | None) -> dict[str, Any]:
     """Mean PSNR/SSIM (and LPIPS) over `cameras`, per-view figures, and `renders_dir/<stem>.png` showing
     render | ground truth side by side."""
     if not cameras:
         return {"psnr": None, "ssim": None, "lpips": "skipped: no test views", "n_views": 0, "views": []}
-    truths = ImageCache(cameras, max_cache_gb, trainer.scene.root, desc="test images")
+    truths = ImageCache(cameras, max_cache_gb, source.scene.root, desc="test images")
     lpips_fn, lpips_note = lpips_scorer()
     views = []
-    for j, (cam, render) in enumerate(zip(cameras, trainer.render_views(cameras))):
+    for j, (cam, render) in enumerate(zip(cameras, source.render_views(cameras))):
         truth = truths[j].to(render.device)
         row = {"name": cam.name, "psnr": psnr(render, truth), "ssim": float(ssim(render, truth).item())}
         if lpips_fn is not None:

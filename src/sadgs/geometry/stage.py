@@ -24,6 +24,9 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
 
     KeyboardInterrupt (Ctrl-C, or raised by `on_step`) writes `checkpoint.pt`, marks the stage interrupted
     and propagates; `resume=True` continues from that checkpoint with the configuration stored in it.
+
+    With `pipeline.geometry.from_ply` set, the splat in that file is imported instead of training one
+    (`sadgs.geometry.import_ply`): checked against the capture, no checkpoint, never resumable.
     """
     from sadgs.gaussians.ply import save_ply
     from sadgs.geometry.evaluate import evaluate_views, plot_training_curve
@@ -32,6 +35,10 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
 
     run = RunFolder(out)
     cfg, data_cfg = pipeline.geometry, pipeline.data
+    if cfg.from_ply is not None:
+        from sadgs.geometry.import_ply import import_geometry
+
+        return import_geometry(cfg.from_ply, data, run, pipeline, runtime, resume=resume)
     stage_dir = run.root / STAGE
     checkpoint_path = stage_dir / "checkpoint.pt"
     state = None
