@@ -161,7 +161,8 @@ def test_an_incomplete_stage_is_redone(complete, toy_scene, tmp_path, capsys):
     run = copy_of(complete[0], tmp_path)
     (run.root / "priors" / "anchors.safetensors").unlink()  # an output vanished: the stage is not complete
     assert not run.is_complete("priors")
-    assert list(run_pipeline(toy_scene, run.root, tiny_config(), progress=False)) == ["priors"]
+    # the semantic field was made from the old anchors: it is made again from the new ones
+    assert list(run_pipeline(toy_scene, run.root, tiny_config(), progress=False)) == ["priors", "semantic"]
     assert "sadgs run: [2/3] priors: running" in said(capsys)
     assert run.is_complete("priors") and (run.root / "priors" / "anchors.safetensors").is_file()
 
@@ -179,25 +180,30 @@ def test_an_incomplete_stage_is_redone(complete, toy_scene, tmp_path, capsys):
     assert torch.load(run.root / "geometry" / "checkpoint.pt", weights_only=True)["step"] == ITERATIONS
 
 
-def test_complete_stages_keep_their_recorded_config(complete, toy_scene, tmp_path):
+def test_a_changed_setting_of_a_complete_stage_is_refused_not_ignored(complete, toy_scene, tmp_path):
     run = copy_of(complete[0], tmp_path)
+    recorded = run.load_config()
+    for section, field_name, value in (("semantic", "iterations", 7), ("data", "downscale", 2),
+                                       ("priors", "views_per_track", 3)):
+        changed = tiny_config()
+        setattr(getattr(changed, section), field_name, value)
+        with pytest.raises(SadgsError, match=f"{section}.{field_name}") as error:
+            run_pipeline(toy_scene, run.root, changed, progress=False)
+        assert "delete" in str(error.value) and "\n" not in str(error.value)
+    assert run.load_config() == recorded
+
+    # no stage was made with the decoding section: a new temperature applies and is recorded
     changed = tiny_config()
-    changed.semantic.iterations = 7
-    changed.data.downscale = 2
-    changed.priors.views_per_track = 3
     changed.decoding.temperature = 0.5
     assert run_pipeline(toy_scene, run.root, changed, progress=False) == {}
-    saved = run.load_config()
-    assert saved.semantic.iterations == ITERATIONS and saved.data.downscale == 1
-    assert saved.priors == RunFolder(complete[0]).load_config().priors
-    assert saved.decoding.temperature == 0.5  # no stage was made with the decoding section
+    assert run.load_config().decoding.temperature == 0.5
 
-    # once the semantic stage is incomplete, the new semantic section applies; geometry's data stays
+    # once the semantic stage is incomplete, the new semantic section applies
     (run.root / "semantic" / "point_cloud.ply").unlink()
+    changed.semantic.iterations = 7
     assert list(run_pipeline(toy_scene, run.root, changed, progress=False)) == ["semantic"]
     assert json.loads((run.root / "semantic" / "metrics.json").read_text())["iterations"] == 7
-    saved = run.load_config()
-    assert saved.semantic.iterations == 7 and saved.data.downscale == 1
+    assert run.load_config().semantic.iterations == 7
 
 
 def labels_of_another_scene(folder: Path) -> Path:
@@ -245,16 +251,16 @@ def test_eval_and_query_steps_run_once_per_settings(tmp_path, minilm_encoder, ca
     run_dir = make_semantic_run(tmp_path, minilm_encoder)
     labels = write_labels(tmp_path / "labels")
     scene = tmp_path / "scene"
-    ran = run_pipeline(scene, run_dir, demo_preset(), labels=labels, queries=("red mug",), progress=False)
+    recorded = RunFolder(run_dir).load_config()  # continuing a run starts from its config, as the CLI does
+    ran = run_pipeline(scene, run_dir, recorded, labels=labels, queries=("red mug",), progress=False)
     assert list(ran) == ["query", "eval-lerf-ovs"]
     numbers = json.loads((run_dir / "report.json").read_text())
     assert numbers["semantic"]["loc_acc"] == 1.0
     assert json.loads((RunFolder(run_dir).query_dir("red mug") / "query.json").read_text())["temperature"] == 1.0
-    assert run_pipeline(scene, run_dir, demo_preset(), labels=labels, queries=("red mug",), progress=False) == {}
-    assert list(run_pipeline(scene, run_dir, demo_preset(), labels=labels, frames="test", progress=False)) == ["eval-lerf-ovs"]
+    assert run_pipeline(scene, run_dir, recorded, labels=labels, queries=("red mug",), progress=False) == {}
+    assert list(run_pipeline(scene, run_dir, recorded, labels=labels, frames="test", progress=False)) == ["eval-lerf-ovs"]
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["summary"]["frames"] == 1
-    hotter = demo_preset()
-    hotter.decoding.temperature = 0.5
+    hotter = dataclasses.replace(recorded, decoding=dataclasses.replace(recorded.decoding, temperature=0.5))
     ran = run_pipeline(scene, run_dir, hotter, labels=labels, frames="test", queries=("red mug",), progress=False)
     assert list(ran) == ["query", "eval-lerf-ovs"]  # a new temperature redoes both
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["temperature"] == 0.5

@@ -21,10 +21,12 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
-    except OSError as exc:
-        if exc.filename is None:  # a failed write() names no file: name the output it was for
-            exc.filename = str(path)
-        raise
+    except OSError as exc:  # a full disk, a quota, a file-size limit, a read-only folder; numpy's short writes
+        from sadgs.errors import input_error
+
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        raise input_error(path, f"could not be written ({reason})",
+                          "free disk space or pass another --out; nothing unfinished is marked complete") from None
     finally:
         if tmp.exists():
             tmp.unlink()

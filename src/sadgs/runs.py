@@ -156,6 +156,8 @@ class RunFolder:
 
     def load_config(self) -> PipelineConfig:
         """The run's recorded config; a folder of another run format is a one-line error."""
+        if not self.root.is_dir():
+            raise input_error(self.root, "run folder not found", "pass a folder made by `sadgs run` or `sadgs demo`")
         if not self.config_path.exists():
             raise input_error(self.config_path, "not a run folder (no config.json)",
                               "pass a folder made by `sadgs run`, `sadgs geometry` or `sadgs demo`")

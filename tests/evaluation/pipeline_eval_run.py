@@ -91,7 +91,9 @@ def make_semantic_run(root: Path, encoder, *, semantic: bool = True) -> Path:
     scene = write_scene(root)
     run_dir = root / "run"
     run = RunFolder(run_dir)
-    run.save_config(demo_preset())
+    cfg = demo_preset()  # as a real run records them: the priors' specs resolved to paths
+    cfg.priors.masks, cfg.priors.describer = f"import-gg:{scene / 'object_mask'}", f"file:{scene / 'descriptions.json'}"
+    run.save_config(cfg)
     run.set_data(scene)
     g = _gaussians()
     for stage in ("geometry", "priors"):

@@ -53,13 +53,28 @@ STAGE_SECTIONS = {"geometry": ("data", "geometry"), "priors": ("priors", "text_e
 and the semantic field must keep the resolution the geometry was trained at, the field its anchors)."""
 
 
-def prepare_config(run: RunFolder, cfg: PipelineConfig) -> PipelineConfig:
-    """The config this invocation runs with: the given one, except the sections of complete stages."""
-    if run.has_config():
-        recorded = run.load_config()
-        for stage, sections in STAGE_SECTIONS.items():
-            if run.is_complete(stage):
-                cfg = dataclasses.replace(cfg, **{s: getattr(recorded, s) for s in sections})
+def prepare_config(run: RunFolder, cfg: PipelineConfig, data: Path) -> PipelineConfig:
+    """The config this invocation runs with: the given one, with the sections of complete stages as recorded.
+
+    A complete stage is never silently kept under settings it was not made with: a changed section of a
+    complete stage is a one-line error that says how to redo that stage."""
+    from sadgs.config import differences
+    from sadgs.errors import SadgsError
+    from sadgs.priors.preflight import normalized_specs
+
+    if not run.has_config():
+        return cfg
+    recorded = run.load_config()
+    for stage, sections in STAGE_SECTIONS.items():
+        if not run.is_complete(stage):
+            continue
+        given = dataclasses.replace(cfg, priors=normalized_specs(cfg.priors, data)) if stage == "priors" else cfg
+        changes = [c for s in sections for c in differences(getattr(recorded, s), getattr(given, s), s)]
+        if changes:
+            raise SadgsError(f"{run.root}: the {stage} stage is complete and was made with other settings "
+                             f"({'; '.join(changes)}): delete {run.root / stage} to redo it with the new ones, "
+                             "drop those flags, or pass another --out")
+        cfg = dataclasses.replace(cfg, **{s: getattr(recorded, s) for s in sections})
     return cfg
 
 
@@ -196,7 +211,7 @@ def run_pipeline(
             raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
     run.check_scene(data)
     runtime = start_runtime(cfg.runtime)
-    cfg = prepare_config(run, cfg)
+    cfg = prepare_config(run, cfg, data)
     cfg = preflight(data, run, cfg, labels=labels, protocol=protocol, frames=frames, queries=queries)
     run.save_config(cfg)
     if not run.manifest().get("data"):
@@ -218,7 +233,8 @@ def run_pipeline(
     seconds: dict[str, float] = {}
     for index, (name, work, complete) in enumerate(steps, 1):
         prefix = f"[{index}/{len(steps)}] {name}"
-        if complete():
+        upstream_ran = any(stage in seconds for stage in STAGE_SECTIONS)
+        if complete() and not upstream_ran:  # a redone stage's successors are made again from its outputs
             _say(f"{prefix}: complete, skipped")
         else:
             _say(f"{prefix}: {'resuming' if _resumable(run, name) else 'running'}")

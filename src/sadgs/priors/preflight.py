@@ -11,6 +11,7 @@ lists and small files only: no model is built and no tensor of a checkpoint is r
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from sadgs.priors.masks import (
     check_sam2_checkpoint,
     check_sam_checkpoint,
     parse_mask_spec,
+    sam2_config_for,
     sam2_resolution_overrides,
 )
 from sadgs.priors.text_encoders import check_text_encoder, parse_encoder_name
@@ -64,12 +66,35 @@ def resolve_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
     return dataclasses.replace(cfg, masks=masks, describer=describer)
 
 
+def normalized_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
+    """The specs as a run records them, without touching any file: `auto`/bare filled in, paths absolute, a
+    SAM2 release checkpoint's config named. Two spellings of the same priors normalise to the same strings."""
+    cfg = resolve_specs(cfg, scene)
+    masks = parse_mask_spec(cfg.masks)
+    masks = dataclasses.replace(masks, path=masks.path.expanduser().resolve())
+    if masks.kind == "sam2" and masks.config is None:
+        with contextlib.suppress(SadgsError):
+            masks = dataclasses.replace(masks, config=sam2_config_for(masks.path))
+    describer = parse_describer_spec(cfg.describer)
+    if describer.kind in ("file", "qwen3-vl"):
+        describer = dataclasses.replace(describer, target=str(Path(describer.target).expanduser().resolve()))
+    video_checkpoint = cfg.video_checkpoint
+    if video_checkpoint:
+        path, _, config = video_checkpoint.partition(",")
+        path = Path(path).expanduser().resolve()
+        if not config:
+            with contextlib.suppress(SadgsError):
+                config = sam2_config_for(path)
+        video_checkpoint = f"{path},{config}" if config else str(path)
+    return dataclasses.replace(cfg, masks=str(masks), describer=str(describer), video_checkpoint=video_checkpoint)
+
+
 def preflight_priors(cfg: PriorsConfig, scene: Scene, text_encoder: TextEncoderConfig | None = None) -> PriorsConfig:
     """Resolve and check everything the priors stage needs before it starts; returns the resolved config
     (absolute paths, the SAM2 config named). `text_encoder`, the anchors' encoder, is checked when given.
 
     Syntax comes first (all specs), then files and servers, cheapest first."""
-    cfg = resolve_specs(cfg, scene.root)
+    cfg = normalized_specs(cfg, scene.root)
     masks = parse_mask_spec(cfg.masks)
     describer = parse_describer_spec(cfg.describer)
     sam2_resolution_overrides(cfg.sam2_image_size)
@@ -92,8 +117,7 @@ def preflight_priors(cfg: PriorsConfig, scene: Scene, text_encoder: TextEncoderC
         check_sam_checkpoint(masks.path)
         if video_checkpoint:
             path, _, config = video_checkpoint.partition(",")
-            path = Path(path).expanduser().resolve()
-            video_checkpoint = f"{path},{check_sam2_checkpoint(path, config or None)}"
+            video_checkpoint = f"{path},{check_sam2_checkpoint(Path(path), config or None)}"
     else:
         mask_ids = check_imported_masks(masks.path, scene.cameras)
 
