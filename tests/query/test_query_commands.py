@@ -153,7 +153,7 @@ def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> 
         (("query", "{run}", "--queries", "  "), "empty query"),
         (("export", "{run}", "--queries", "", "--out", "{tmp}/x.ply"), "empty query"),
         (("query", "{run}", "--queries", "red apple", "--views", "nope.png"), "unknown view 'nope.png'"),
-        (("query", "{tmp}/missing", "--queries", "red apple"), "not a run folder (no config.json)"),
+        (("query", "{tmp}/missing", "--queries", "red apple"), "run folder not found"),
         (("query", "{tmp}", "--queries", "red apple"), "not a run folder (no config.json)"),
         (("query", "{bare}", "--queries", "red apple"), "no semantic stage"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.txt"), "path ending in .ply"),
