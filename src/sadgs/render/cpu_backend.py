@@ -141,10 +141,10 @@ class _Composite(torch.autograd.Function):
         ext = _extension()
         means2d, conics, opacities, values = (t.detach().contiguous() for t in (means2d, conics, opacities, values))
         offsets, ids = ext.bin_gaussians(means2d, radii.contiguous(), depths.detach().to(means2d.dtype).contiguous(), width, height)
-        rendered, transmittance, last, _, boxes = ext.composite_forward(
+        rendered, transmittance, last, _, boxes, work = ext.composite_forward(
             means2d, conics, opacities, values, offsets, ids, width, height
         )
-        ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last)
+        ctx.save_for_backward(means2d, conics, opacities, values, offsets, ids, boxes, work, transmittance, last)
         ctx.settings = (width, height, deterministic())
         # The depth channel is returned on its own: slicing it off outside would cost two zero-filled
         # image-sized gradients (slice backward) and their sum in every backward.
@@ -152,7 +152,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_leading, grad_last, grad_alpha):  # type: ignore[override]
-        means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last = ctx.saved_tensors
+        means2d, conics, opacities, values, offsets, ids, boxes, work, transmittance, last = ctx.saved_tensors
         shape = transmittance.shape
         if grad_leading is None:
             grad_leading = torch.zeros(shape + (values.shape[-1] - 1,), dtype=values.dtype)
@@ -163,7 +163,7 @@ class _Composite(torch.autograd.Function):
         else:
             grad_alpha = grad_alpha[..., 0]
         grads = _extension().composite_backward(
-            means2d, conics, opacities, values, offsets, ids, boxes, transmittance, last,
+            means2d, conics, opacities, values, offsets, ids, boxes, work, transmittance, last,
             grad_leading.contiguous(), grad_last.contiguous(), grad_alpha.contiguous(), *ctx.settings,
         )
         return (*grads, None, None, None, None)

@@ -13,8 +13,9 @@
 // tile's pixels and adds
 // it once per tile to a per-thread copy of the gradients (atomics only when those copies would be too big):
 // nothing per pixel-Gaussian pair is ever stored. The threads take tiles dynamically, so which tiles' sums meet in
-// which copy, and the rounding, vary from run to run; the deterministic backward gives each thread a fixed range of
-// tiles instead and never uses atomics, so a fixed thread count gives bit-identical gradients.
+// which copy, and the rounding, vary from run to run; the deterministic backward gives each thread a fixed set of
+// tiles instead (balanced by the work the forward measured) and never uses atomics, so a fixed thread count gives
+// bit-identical gradients.
 
 #include <torch/extension.h>
 
@@ -25,6 +26,10 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <functional>
+#include <numeric>
+#include <queue>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -231,7 +236,7 @@ template <typename scalar_t>
 void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
                   const int64_t* off, const int32_t* id, int64_t C, int64_t N, int64_t D,
                   const Grid& grid, scalar_t* out_value, scalar_t* out_transmittance, int32_t* out_last,
-                  int32_t* boxes, int64_t* blended) {
+                  int32_t* boxes, int64_t* work, int64_t* blended) {
     const int64_t n_tiles = grid.n_tiles();
     footprint_boxes(mean, conic, opac, C * N, grid, boxes);
     int64_t blended_total = 0;
@@ -253,7 +258,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
             std::fill(last, last + kTileCells, 0);
             for (int p = 0; p < kTileCells; ++p) done[p] = x0 + p % kRowStride >= x1;  // columns past the image edge
             const int64_t active = (x1 - x0) * (y1 - y0);
-            int64_t n_done = 0;
+            int64_t n_done = 0, chunks = 0;
             for (int64_t k = begin; k < end && n_done < active; ++k) {
                 if (k + kPrefetchAhead < end)
                     prefetch_gaussian(mean, conic, opac, value, boxes, c * N + id[k + kPrefetchAhead], D);
@@ -267,6 +272,7 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                 box_in_tile(boxes + 4 * i, x0, x1, y0, y1, col_begin, col_end, y_begin, y_end);
                 for (int64_t y = y_begin; y < y_end; ++y)
                     for (int64_t col = col_begin; col < col_end; col += kChunk) {
+                        ++chunks;
                         const int64_t p0 = (y - y0) * kRowStride + col;
                         scalar_t* Tr = T + p0;
                         int32_t *last_r = last + p0, *done_r = done + p0;
@@ -316,13 +322,14 @@ void forward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* o
                     out_last[pix] = last[p];
                     for (int64_t d = 0; d < D; ++d) out_value[pix * D + d] = acc[d * kTileCells + p];
                 }
+            work[job] = chunks;
         }
     }
     *blended = blended_total;
 }
 
-// Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar), footprint
-// boxes (C,N,4) int32 for the backward).
+// Returns (values (C,H,W,D), transmittance (C,H,W), last (C,H,W) int32, blended pairs (int64 scalar), and for the
+// backward the footprint boxes (C,N,4) int32 and the SIMD chunks evaluated per tile (C,n_tiles) int64.
 std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                              torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
                                              int64_t width, int64_t height) {
@@ -335,15 +342,16 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means2d, torch::Tenso
     auto out_transmittance = torch::empty({C, height, width}, options);
     auto out_last = torch::empty({C, height, width}, torch::kInt32);
     auto boxes = torch::empty({C, N, 4}, torch::kInt32);
+    auto work = torch::empty({C, grid.n_tiles()}, torch::kInt64);
     auto blended = torch::zeros({}, torch::kInt64);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_forward", [&] {
         forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
                                values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                C, N, D, grid, out_value.data_ptr<scalar_t>(),
                                out_transmittance.data_ptr<scalar_t>(), out_last.data_ptr<int32_t>(),
-                               boxes.data_ptr<int32_t>(), blended.data_ptr<int64_t>());
+                               boxes.data_ptr<int32_t>(), work.data_ptr<int64_t>(), blended.data_ptr<int64_t>());
     });
-    return {out_value, out_transmittance, out_last, blended, boxes};
+    return {out_value, out_transmittance, out_last, blended, boxes, work};
 }
 
 // Gradient sums of one thread: straight into the outputs (thread 0, or the only thread), into a private
@@ -365,24 +373,36 @@ struct GradientSink {
 
 constexpr int64_t kMaxPrivateGradientBytes = int64_t(512) << 20;
 
-// The deterministic backward's static partition: thread `thread` of `team` gets the jobs [begin, end), contiguous
-// ranges of about equal cost, where a tile costs 1 + the length of its list walked back to front (the forward's
-// largest `last`). It depends only on the data and the team size, so every run sums the same tiles in each thread.
-inline void job_range(const std::vector<int64_t>& cost_prefix, int thread, int team, int64_t& begin, int64_t& end) {
-    const int64_t total = cost_prefix.back();
-    auto start = [&](int t) {  // the first job whose preceding cost reaches t / team of the total
-        if (t >= team) return int64_t(cost_prefix.size()) - 1;
-        return int64_t(std::lower_bound(cost_prefix.begin(), cost_prefix.end() - 1, (total * t + team - 1) / team) -
-                       cost_prefix.begin());
-    };
-    begin = start(thread), end = start(thread + 1);
+// The deterministic backward's schedule, longest jobs first: by decreasing cost (ties by index), each job goes to
+// the thread with the least cost so far (ties to the lowest thread); every thread then runs its jobs in index
+// order. A job costs its tile's pixels plus the SIMD chunks the forward evaluated there (a tile's fixed work
+// measured worth 230-440 chunks at 17 channels). The schedule depends only on the data and the team size, so
+// every run sums the same tiles in each thread; unlike contiguous ranges it stays balanced when a few tiles
+// hold most of the work.
+inline std::vector<std::vector<int64_t>> static_schedule(const int64_t* work, int64_t n_jobs, int team) {
+    std::vector<int64_t> order(n_jobs);
+    std::iota(order.begin(), order.end(), int64_t(0));
+    std::sort(order.begin(), order.end(),
+              [&](int64_t a, int64_t b) { return work[a] > work[b] || (work[a] == work[b] && a < b); });
+    using Load = std::pair<int64_t, int>;  // (cost so far, thread)
+    std::priority_queue<Load, std::vector<Load>, std::greater<Load>> loads;
+    for (int thread = 0; thread < team; ++thread) loads.push({0, thread});
+    std::vector<std::vector<int64_t>> jobs(team);
+    for (const int64_t job : order) {
+        const Load lightest = loads.top();
+        loads.pop();
+        jobs[lightest.second].push_back(job);
+        loads.push({lightest.first + kTile * kTile + work[job], lightest.second});
+    }
+    for (std::vector<int64_t>& list : jobs) std::sort(list.begin(), list.end());
+    return jobs;
 }
 
 template <typename scalar_t>
 void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* opac, const scalar_t* value,
                    const int64_t* off, const int32_t* id, const int32_t* boxes, const scalar_t* transmittance,
-                   const int32_t* last_in, const scalar_t* grad_leading, const scalar_t* grad_last,
-                   const scalar_t* grad_alpha, int64_t C, int64_t N,
+                   const int32_t* last_in, const int64_t* work, const scalar_t* grad_leading,
+                   const scalar_t* grad_last, const scalar_t* grad_alpha, int64_t C, int64_t N,
                    int64_t D, const Grid& grid, bool deterministic, scalar_t* g_mean, scalar_t* g_conic,
                    scalar_t* g_opac, scalar_t* g_value) {
     const int64_t n_tiles = grid.n_tiles(), n_jobs = C * n_tiles;
@@ -395,21 +415,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
     if (deterministic) threads = int(std::min<int64_t>(threads, 1 + kMaxPrivateGradientBytes / copy_bytes));
     const bool private_copies = threads > 1 && int64_t(threads - 1) * copy_bytes <= kMaxPrivateGradientBytes;
     std::vector<std::vector<scalar_t>> copies(private_copies ? threads - 1 : 0);
-    std::vector<int64_t> cost_prefix;
-    if (deterministic) {
-        cost_prefix.assign(n_jobs + 1, 0);
-#pragma omp parallel for schedule(static) num_threads(threads)
-        for (int64_t job = 0; job < n_jobs; ++job) {
-            const int64_t c = job / n_tiles, t = job % n_tiles;
-            const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
-            const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
-            int32_t max_last = 0;
-            for (int64_t y = y0; y < y1; ++y)
-                for (int64_t x = x0; x < x1; ++x) max_last = std::max(max_last, last_in[(c * grid.height + y) * grid.width + x]);
-            cost_prefix[job + 1] = 1 + max_last;
-        }
-        for (int64_t job = 0; job < n_jobs; ++job) cost_prefix[job + 1] += cost_prefix[job];
-    }
+    std::vector<std::vector<int64_t>> schedule;  // the deterministic backward's jobs per thread
 #pragma omp parallel num_threads(threads)
     {
         const int thread = omp_get_thread_num();
@@ -557,9 +563,9 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
             }
         };
         if (deterministic) {
-            int64_t begin, end;
-            job_range(cost_prefix, thread, omp_get_num_threads(), begin, end);
-            for (int64_t job = begin; job < end; ++job) backward_tile(job);
+#pragma omp single
+            schedule = static_schedule(work, n_jobs, omp_get_num_threads());
+            for (const int64_t job : schedule[thread]) backward_tile(job);
         } else {
 #pragma omp for schedule(dynamic, 1)
             for (int64_t job = 0; job < n_jobs; ++job) backward_tile(job);
@@ -582,8 +588,8 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
 // Returns gradients w.r.t. (means2d, conics, opacities, values).
 std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opacities,
                                               torch::Tensor values, torch::Tensor offsets, torch::Tensor ids,
-                                              torch::Tensor boxes, torch::Tensor transmittance, torch::Tensor last,
-                                              torch::Tensor grad_leading, torch::Tensor grad_last,
+                                              torch::Tensor boxes, torch::Tensor work, torch::Tensor transmittance,
+                                              torch::Tensor last, torch::Tensor grad_leading, torch::Tensor grad_last,
                                               torch::Tensor grad_alpha, int64_t width, int64_t height,
                                               bool deterministic) {
     const Grid grid = make_grid(width, height);
@@ -595,13 +601,15 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
     grad_alpha = grad_alpha.contiguous(), transmittance = transmittance.contiguous(), last = last.contiguous();
     boxes = boxes.contiguous();
     TORCH_CHECK(boxes.numel() == C * N * 4, "composite_backward: boxes must be composite_forward's (C, N, 4)");
+    work = work.contiguous();
+    TORCH_CHECK(work.numel() == C * grid.n_tiles(), "composite_backward: work must be composite_forward's (C, n_tiles)");
     auto g_mean = torch::zeros_like(means2d), g_conic = torch::zeros_like(conics);
     auto g_opac = torch::zeros_like(opacities), g_value = torch::zeros_like(values);
     AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "composite_backward", [&] {
         backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opacities.data_ptr<scalar_t>(),
                                 values.data_ptr<scalar_t>(), offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                 boxes.data_ptr<int32_t>(), transmittance.data_ptr<scalar_t>(), last.data_ptr<int32_t>(),
-                                grad_leading.data_ptr<scalar_t>(), grad_last.data_ptr<scalar_t>(),
+                                work.data_ptr<int64_t>(), grad_leading.data_ptr<scalar_t>(), grad_last.data_ptr<scalar_t>(),
                                 grad_alpha.data_ptr<scalar_t>(), C, N, D, grid, deterministic,
                                 g_mean.data_ptr<scalar_t>(), g_conic.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
                                 g_value.data_ptr<scalar_t>());
