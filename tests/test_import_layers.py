@@ -14,10 +14,11 @@ LAYERS = [
     {"semantic"},
     {"query"},
     {"evaluation"},
+    {"synthetic"},
     {"pipeline"},
     {"cli", "doctor", "__main__"},
 ]
-"""scene → gaussians/render → geometry/priors → semantic → query → evaluation → pipeline → cli, over the
+"""scene → gaussians/render → geometry/priors → semantic → query → evaluation → (synthetic) → pipeline → cli, over the
 shared base (config, errors, io, runs). A module may import its own layer and those below."""
 
 

@@ -34,7 +34,7 @@ def toy_config():
 
 @pytest.fixture(scope="module")
 def toy_spec(tmp_path_factory) -> Path:
-    from sadgs.scene.synthetic import DEFAULT_SPEC
+    from sadgs.synthetic import DEFAULT_SPEC
 
     spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
     spec["image"].update(width=40, height=30, supersample=1)

@@ -45,7 +45,7 @@ def tiny_config() -> PipelineConfig:
 @pytest.fixture(scope="module")
 def toy_scene(tmp_path_factory) -> Path:
     """A `sadgs synth` scene at 40×30, 10 views: images, sparse points, object_mask/ and descriptions.json."""
-    from sadgs.scene.synthetic import DEFAULT_SPEC, generate_scene, load_spec
+    from sadgs.synthetic import DEFAULT_SPEC, generate_scene, load_spec
 
     root = tmp_path_factory.mktemp("toy_scene")
     spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())

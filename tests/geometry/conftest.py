@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from sadgs.scene.synthetic.views import look_at
+from sadgs.synthetic.views import look_at
 
 WIDTH, HEIGHT = 32, 24
 N_CAMERAS = 10

@@ -18,7 +18,7 @@ from sadgs.geometry.images import ImageCache
 from sadgs.geometry.init import initial_gaussians, knn_log_scales, random_points_in_view
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.geometry.trainer import active_sh_degree, means_lr
-from sadgs.scene.synthetic.views import look_at as world_to_camera_looking_at
+from sadgs.synthetic.views import look_at as world_to_camera_looking_at
 from sadgs.scene.types import Camera, Scene
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from sadgs.scene.synthetic.spec import DEFAULT_SPEC, SceneSpec, spec_from_dict
+from sadgs.synthetic.spec import DEFAULT_SPEC, SceneSpec, spec_from_dict
 
 
 def small_spec_dict(**overrides) -> dict:
@@ -40,7 +40,7 @@ _SCENES: dict[int, tuple[SceneSpec, Path]] = {}
 def small_scene(tmp_path_factory, seed: int = 7) -> tuple[SceneSpec, Path]:
     """The small scene, generated once per test session (this module is imported once) and shared."""
     if seed not in _SCENES:
-        from sadgs.scene.synthetic import generate_scene
+        from sadgs.synthetic import generate_scene
 
         spec = small_spec()
         out = tmp_path_factory.mktemp(f"synth_small_{seed}") / "scene"

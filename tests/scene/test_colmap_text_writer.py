@@ -8,8 +8,8 @@ import pytest
 from synth_fixtures import small_scene
 
 from sadgs.scene.colmap_text import rotation_to_quaternion, write_colmap_text
-from sadgs.scene.synthetic.geometry import rotation_xyz
-from sadgs.scene.synthetic.views import orbit_cameras
+from sadgs.synthetic.geometry import rotation_xyz
+from sadgs.synthetic.views import orbit_cameras
 from sadgs.scene.types import Camera
 
 

@@ -7,9 +7,9 @@ import pytest
 from synth_fixtures import small_scene
 
 from sadgs.priors.formats import read_track_mask
-from sadgs.scene.synthetic.geometry import Primitive, bound_radius_of, build_primitives, cast_rays, rotation_xyz
-from sadgs.scene.synthetic.spec import PartSpec
-from sadgs.scene.synthetic.views import orbit_cameras
+from sadgs.synthetic.geometry import Primitive, bound_radius_of, build_primitives, cast_rays, rotation_xyz
+from sadgs.synthetic.spec import PartSpec
+from sadgs.synthetic.views import orbit_cameras
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from sadgs.evaluation.labels import read_lerf_labels
 from sadgs.priors.formats import read_track_mask
 from sadgs.scene import load_image, load_scene
 from sadgs.scene.inspect import describe_scene
-from sadgs.scene.synthetic.contours import largest_component, upscale_mask
-from sadgs.scene.synthetic.views import orbit_cameras
+from sadgs.synthetic.contours import largest_component, upscale_mask
+from sadgs.synthetic.views import orbit_cameras
 
 
 def test_load_scene_reads_cameras_points_and_split(tmp_path_factory):

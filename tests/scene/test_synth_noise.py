@@ -10,7 +10,7 @@ from scipy import ndimage
 from synth_fixtures import small_scene, small_spec
 
 from sadgs.priors.formats import read_descriptions, read_track_mask
-from sadgs.scene.synthetic.tracker_noise import simulate_tracker
+from sadgs.synthetic.tracker_noise import simulate_tracker
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ from synth_fixtures import small_scene, small_spec, small_spec_dict, tree_hashes
 
 from sadgs.errors import SadgsError
 from sadgs.priors.formats import read_track_mask
-from sadgs.scene.synthetic import generate_scene, load_spec
-from sadgs.scene.synthetic import generate as generate_module
-from sadgs.scene.synthetic.contours import largest_component
+from sadgs.synthetic import generate_scene, load_spec
+from sadgs.synthetic import generate as generate_module
+from sadgs.synthetic.contours import largest_component
 
 
 def tiny(**overrides):
@@ -63,7 +63,7 @@ def test_layout_and_names(tmp_path):
 
 
 def test_lerf_labels_match_the_exact_ids(tmp_path_factory):
-    from sadgs.scene.synthetic.contours import upscale_mask
+    from sadgs.synthetic.contours import upscale_mask
 
     spec, out = small_scene(tmp_path_factory)
     scale = spec.labels.scale

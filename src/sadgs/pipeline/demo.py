@@ -37,7 +37,7 @@ SCENE_STAGE = "scene"
 def ensure_scene(run: RunFolder, spec_path: Optional[Path], seed: int, progress: bool = True) -> tuple[Path, Path]:
     """Generate DIR/scene once (recorded as the stage `scene`); returns (scene folder, its LERF-OVS labels)."""
     from sadgs.errors import SadgsError
-    from sadgs.scene.synthetic import generate_scene, load_spec
+    from sadgs.synthetic import generate_scene, load_spec
 
     spec = load_spec(spec_path)
     scene_dir = run.root / "scene"

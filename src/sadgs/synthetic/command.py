@@ -23,8 +23,8 @@ class SynthCommand:
     """Show a progress bar while the views are ray-cast."""
 
     def run(self) -> int:
-        from sadgs.scene.synthetic.generate import generate_scene
-        from sadgs.scene.synthetic.spec import load_spec
+        from sadgs.synthetic.generate import generate_scene
+        from sadgs.synthetic.spec import load_spec
 
         summary = generate_scene(load_spec(self.spec), self.seed, self.out, spec_path=self.spec, overwrite=self.overwrite, progress=self.progress)
         print(

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sadgs.scene.synthetic.spec import SceneSpec
-from sadgs.scene.synthetic.tracker_noise import TrackerOutput
+from sadgs.synthetic.spec import SceneSpec
+from sadgs.synthetic.tracker_noise import TrackerOutput
 
 
 def object_centres(spec: SceneSpec) -> np.ndarray:

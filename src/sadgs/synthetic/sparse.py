@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sadgs.scene.synthetic.geometry import Primitive, cast_rays
+from sadgs.synthetic.geometry import Primitive, cast_rays
 from sadgs.scene.types import Camera
 
 VISIBILITY_TOLERANCE = 1e-6

@@ -30,13 +30,13 @@ from sadgs.evaluation.labels import label_object, write_lerf_label
 from sadgs.io import write_json, write_text
 from sadgs.priors.formats import write_descriptions, write_track_mask
 from sadgs.scene.colmap_text import write_colmap_text
-from sadgs.scene.synthetic.contours import mask_polygon_and_bbox, upscale_mask
-from sadgs.scene.synthetic.describe import describe_tracks
-from sadgs.scene.synthetic.geometry import build_primitives
-from sadgs.scene.synthetic.sparse import sample_sparse_points
-from sadgs.scene.synthetic.spec import DEFAULT_SPEC, SceneSpec, spec_to_dict
-from sadgs.scene.synthetic.tracker_noise import SpecError, TrackerOutput, simulate_tracker
-from sadgs.scene.synthetic.views import orbit_cameras, render_view
+from sadgs.synthetic.contours import mask_polygon_and_bbox, upscale_mask
+from sadgs.synthetic.describe import describe_tracks
+from sadgs.synthetic.geometry import build_primitives
+from sadgs.synthetic.sparse import sample_sparse_points
+from sadgs.synthetic.spec import DEFAULT_SPEC, SceneSpec, spec_to_dict
+from sadgs.synthetic.tracker_noise import SpecError, TrackerOutput, simulate_tracker
+from sadgs.synthetic.views import orbit_cameras, render_view
 
 SYNTH_FORMAT = "sadgs-synth/1"
 MARKER = "synth.json"
@@ -219,7 +219,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
         "format": SYNTH_FORMAT,
         "scene": spec.scene,
         "seed": seed,
-        "spec_file": str(spec_path) if spec_path else "default (sadgs/scene/synthetic/tabletop.yaml)",
+        "spec_file": str(spec_path) if spec_path else "default (sadgs/synthetic/tabletop.yaml)",
         "views": len(cameras),
         "objects": len(spec.objects),
         "tracks": len(tracker.tracks),

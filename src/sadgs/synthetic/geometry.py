@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from sadgs.scene.synthetic.spec import PartSpec, SceneSpec, TextureSpec
+from sadgs.synthetic.spec import PartSpec, SceneSpec, TextureSpec
 
 EPS_T = 1e-7
 """Smallest accepted ray parameter (metres): hits at the ray origin do not count."""

@@ -4,7 +4,7 @@
 `sadgs synth --spec FILE --seed N --out DIR` is the command line. The default spec is `tabletop.yaml`.
 """
 
-from sadgs.scene.synthetic.generate import generate_scene
-from sadgs.scene.synthetic.spec import DEFAULT_SPEC, SceneSpec, load_spec
+from sadgs.synthetic.generate import generate_scene
+from sadgs.synthetic.spec import DEFAULT_SPEC, SceneSpec, load_spec
 
 __all__ = ["generate_scene", "load_spec", "SceneSpec", "DEFAULT_SPEC"]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from sadgs.scene.synthetic.spec import SceneSpec
+from sadgs.synthetic.spec import SceneSpec
 
 
 class SpecError(ValueError):

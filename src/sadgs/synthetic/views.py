@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sadgs.scene.synthetic.geometry import Primitive, cast_rays, matmul, shade
-from sadgs.scene.synthetic.spec import SceneSpec
+from sadgs.synthetic.geometry import Primitive, cast_rays, matmul, shade
+from sadgs.synthetic.spec import SceneSpec
 from sadgs.scene.types import Camera
 
 
