@@ -115,7 +115,7 @@ def test_gsplat_order_sh3_import_gives_the_trained_runs_metrics(trained, tiny_sc
     assert identity["sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
     alignment = metrics["alignment"]
     assert alignment["visible"] == 1.0 and alignment["point_distance"] < alignment["thresholds"]["max_point_distance"]
-    assert alignment["photo_psnr"] > alignment["other_view_psnr"] + alignment["thresholds"]["min_photo_gain_db"]
+    assert alignment["photo_psnr"] is None  # the sparse points settled it: no renders needed
 
     stage = run / "geometry"
     assert json.loads((stage / "metrics.json").read_text()) == json.loads(json.dumps(metrics))
@@ -211,6 +211,7 @@ def test_without_sparse_points_the_photos_decide(trained, tiny_scene, tmp_path):
     assert scene.points is None or len(scene.points) == 0
     aligned = measure_alignment(scene, g, CPU)
     assert aligned.point_distance is None and aligned.failure() is None
+    assert aligned.photo_psnr > aligned.other_view_psnr + 5
     moved = measure_alignment(scene, transformed(g, rotation=rotation_x(90)), CPU)
     assert moved.failure().startswith("its renders of 8 training views score ")
 

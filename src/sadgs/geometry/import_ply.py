@@ -18,15 +18,16 @@ pixels. `measure_alignment` therefore measures, before anything is written:
 
 `check_alignment` accepts a splat when `visible` ≥ MIN_VISIBLE and either its Gaussians sit on the sparse
 points (`point_distance` ≤ MAX_POINT_DISTANCE) or its renders reproduce the photos (`photo_psnr −
-other_view_psnr` ≥ MIN_PHOTO_GAIN_DB). Either kind of agreement suffices: a splat made from the sparse
-points renders the photos poorly (gain 0.0–0.4 dB), and noisy sparse points can sit far from a well trained
-splat (the tiny test scene's: 0.24). Misaligned splats failed both in every case measured.
+other_view_psnr` ≥ MIN_PHOTO_GAIN_DB, rendered only when the points do not settle it). Either kind of
+agreement suffices: a splat made from the sparse points renders the photos poorly (gain 0.0–0.4 dB), and
+noisy sparse points can sit far from a well trained splat (the tiny test scene's: 0.24). Misaligned splats
+failed both in every case measured.
 
 The thresholds come from `measure_alignment` on bird (÷8), fern (÷2), fox (÷8) and the tiny test scene, for
-aligned splats (one Gaussian per sparse point, coloured by it; 500-iteration demo-preset
-trainings; 300 iterations on the tiny scene) and of the same splats scaled ×2, ×0.5 and ×1.2 (about the
-origin and the scene centre), translated by the extent and by 0.2× the extent, rotated 90° and 180°,
-normalised as nerfstudio's dataparser does, and replaced by another capture's splat; see each threshold.
+aligned splats (one Gaussian per sparse point, coloured by it; 500-iteration demo-preset trainings, 300 on
+the tiny scene) and the same splats scaled ×2, ×0.5 and ×1.2 (about the origin and the scene centre),
+translated by the extent and by 0.2× the extent, rotated 90° and 180°, normalised as nerfstudio's
+dataparser does, or replaced by another capture's splat; see each threshold.
 """
 
 from __future__ import annotations
@@ -58,8 +59,9 @@ describes the import (and nothing looks resumable)."""
 OPAQUE_SHARE = 0.9
 """The figures use the most opaque 90% of the Gaussians: near-transparent ones (floaters, pruning leftovers)
 say little about where the scene is."""
-MAX_CHECK_GAUSSIANS = 200_000
-"""`visible` is measured on a fixed random sample of this many centres (a 3M splat in about a second)."""
+VISIBLE_SAMPLE = 20_000
+"""`visible` is measured on a fixed random sample of this many centres: its standard error is under 0.4%,
+and 200 cameras take about a second."""
 PHOTO_VIEWS = 8
 PHOTO_LONG_SIDE = 160
 
@@ -87,14 +89,12 @@ class Alignment:
     visible: float
     point_distance: Optional[float]
     """None when the capture has no sparse points."""
-    photo_psnr: float
+    photo_psnr: Optional[float]
+    """None when the verdict did not need the renders (seconds per million Gaussians on a CPU): most of the
+    splat out of view, or the sparse points agreeing."""
     other_view_psnr: Optional[float]
-    """None with a single training view."""
+    """None, too, with a single training view."""
     photo_views: int
-
-    @property
-    def photo_gain_db(self) -> Optional[float]:
-        return None if self.other_view_psnr is None else self.photo_psnr - self.other_view_psnr
 
     def failure(self) -> Optional[str]:
         """What disagrees with the capture, with the measured figures, or None when the splat is accepted:
@@ -108,12 +108,12 @@ class Alignment:
                 return None
             disagreements.append(f"its Gaussians lie {self.point_distance:.3f} scene sizes from the capture's "
                                  f"sparse points (median; aligned: under {MAX_POINT_DISTANCE:g})")
-        gain = self.photo_gain_db
-        if gain is not None:
-            if gain >= MIN_PHOTO_GAIN_DB:
+        own, other = self.photo_psnr, self.other_view_psnr
+        if own is not None and other is not None:
+            if own - other >= MIN_PHOTO_GAIN_DB:
                 return None
-            disagreements.append(f"its renders of {self.photo_views} training views score {self.photo_psnr:.1f} dB "
-                                 f"PSNR against their own photos and {self.other_view_psnr:.1f} dB against other views' "
+            disagreements.append(f"its renders of {self.photo_views} training views score {own:.1f} dB PSNR "
+                                 f"against their own photos and {other:.1f} dB against other views' "
                                  f"(aligned: {MIN_PHOTO_GAIN_DB:g} dB more on their own)")
         return "; ".join(disagreements) or None
 
@@ -121,7 +121,7 @@ class Alignment:
         return {
             "visible": round(self.visible, 4),
             "point_distance": None if self.point_distance is None else round(self.point_distance, 5),
-            "photo_psnr": round(self.photo_psnr, 3),
+            "photo_psnr": None if self.photo_psnr is None else round(self.photo_psnr, 3),
             "other_view_psnr": None if self.other_view_psnr is None else round(self.other_view_psnr, 3),
             "photo_views": self.photo_views,
             "thresholds": {"min_visible": MIN_VISIBLE, "max_point_distance": MAX_POINT_DISTANCE,
@@ -174,15 +174,16 @@ def _photo_figures(scene: Scene, g: Gaussians, runtime: Runtime,
 
 def measure_alignment(scene: Scene, g: Gaussians, runtime: Runtime,
                       background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Alignment:
-    """The figures `check_alignment` judges (seconds, also for millions of Gaussians); renders on `background`."""
+    """The figures `check_alignment` judges; the photos (rendered on `background`) only when the verdict
+    needs them. Seconds for a million Gaussians; the renders add about 20 s per million on 2 CPU cores."""
     from scipy.spatial import cKDTree
 
     from sadgs.geometry.init import _visible_in_any
 
     centres = _opaque(g)
     sample = centres
-    if len(sample) > MAX_CHECK_GAUSSIANS:
-        sample = sample[np.random.default_rng(0).choice(len(sample), MAX_CHECK_GAUSSIANS, replace=False)]
+    if len(sample) > VISIBLE_SAMPLE:
+        sample = sample[np.random.default_rng(0).choice(len(sample), VISIBLE_SAMPLE, replace=False)]
     visible = float(_visible_in_any(sample, scene.train_cameras).mean())
     point_distance = None
     if scene.points is not None and len(scene.points) > 0:
@@ -190,6 +191,8 @@ def measure_alignment(scene: Scene, g: Gaussians, runtime: Runtime,
         size = float(np.median(np.linalg.norm(points - np.median(points, axis=0), axis=1)))
         nearest, _ = cKDTree(centres).query(points, workers=-1)
         point_distance = float(np.median(nearest)) / max(size, 1e-12)
+    if visible < MIN_VISIBLE or (point_distance is not None and point_distance <= MAX_POINT_DISTANCE):
+        return Alignment(visible, point_distance, None, None, 0)
     photo_psnr, other_view_psnr, views = _photo_figures(scene, g, runtime, background)
     return Alignment(visible, point_distance, photo_psnr, other_view_psnr, views)
 
