@@ -380,3 +380,26 @@ def test_full_disk_while_writing_leaves_nothing_half_written(run_copy):
     leftovers = [p for p in (run_copy / "query").rglob("*") if p.name.endswith(".tmp") or ".tmp." in p.name]
     assert not leftovers
     assert not (run_copy / "query" / "fern" / "query.json").exists()
+
+
+@pytest.mark.shared
+def test_run_from_an_existing_splat_imports_it_as_the_geometry(fern_run, fern, inputs, tmp_path):
+    """A user's trained splat (here the fern run's own, rewritten by plyfile in gsplat's exporter order)."""
+    from plyfile import PlyData, PlyElement
+
+    source = PlyData.read(str(fern_run[0] / "geometry" / "point_cloud.ply"))["vertex"].data
+    names = [n for n in source.dtype.names if n not in ("nx", "ny", "nz")]
+    splat = np.empty(len(source), dtype=[(n, "<f4") for n in names])
+    for name in names:
+        splat[name] = source[name]
+    ply = tmp_path / "splat.ply"
+    PlyData([PlyElement.describe(splat, "vertex")]).write(str(ply))
+    run = tmp_path / "run"
+    result = sadgs("run", fern, "--out", run, *SMALL, *priors_flags(inputs), "--geometry.from-ply", ply)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((run / "geometry" / "metrics.json").read_text())
+    assert metrics["imported_from"]["path"] == str(ply.resolve())
+    trained = json.loads((fern_run[0] / "geometry" / "metrics.json").read_text())
+    assert metrics["psnr"] == pytest.approx(trained["psnr"], abs=0.05)
+    assert not (run / "geometry" / "checkpoint.pt").exists()
+    assert stage_status(run, "semantic") == "complete"

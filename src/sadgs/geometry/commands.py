@@ -43,6 +43,8 @@ class GeometryCommand:
         metrics = run_geometry(self.scene, self.out, cfg, runtime, resume=self.resume)
         ssim_text = f"{metrics['ssim']:.4f}" if metrics["ssim"] is not None else "n/a"
         psnr_text = f"{metrics['psnr']:.2f} dB" if metrics["psnr"] is not None else "n/a (no test views)"
-        print(f"geometry: {metrics['n_gaussians']} Gaussians after {metrics['iterations']} iterations; "
-              f"test PSNR {psnr_text}, SSIM {ssim_text} → {self.out / 'geometry'}")
+        made = (f"imported from {metrics['imported_from']['path']}" if metrics.get("imported_from")
+                else f"after {metrics['iterations']} iterations")
+        print(f"geometry: {metrics['n_gaussians']} Gaussians {made}; test PSNR {psnr_text}, SSIM {ssim_text} "
+              f"→ {self.out / 'geometry'}")
         return 0

@@ -105,8 +105,10 @@ def write_run_report(run: RunFolder) -> Path:
     if geometry:
         lines += ["## Geometry", "",
                   f"Test PSNR {_fmt(geometry.get('psnr'))} dB, SSIM {_fmt(geometry.get('ssim'), 4)}, "
-                  f"{geometry.get('n_gaussians')} Gaussians after {geometry.get('iterations')} iterations "
-                  f"({_fmt(geometry.get('it_per_s'), 1)} it/s).", ""]
+                  + (f"{geometry.get('n_gaussians')} Gaussians imported from `{geometry['imported_from']['path']}`."
+                     if geometry.get("imported_from") else
+                     f"{geometry.get('n_gaussians')} Gaussians after {geometry.get('iterations')} iterations "
+                     f"({_fmt(geometry.get('it_per_s'), 1)} it/s, {geometry.get('device')}, {geometry.get('backend')})."), ""]
         lines += _link(run, "geometry/training_curve.png", "geometry training curve")
     priors = manifest.get("stages", {}).get("priors", {}).get("metrics", {})
     if priors:
