@@ -15,10 +15,10 @@ LAYERS = [
     {"query"},
     {"evaluation"},
     {"synthetic"},
-    {"pipeline"},
+    {"pipeline", "viewer"},
     {"cli", "doctor", "__main__"},
 ]
-"""scene → gaussians/render → geometry/priors → semantic → query → evaluation → (synthetic) → pipeline → cli, over the
+"""scene → gaussians/render → geometry/priors → semantic → query → evaluation → (synthetic) → pipeline/viewer → cli, over the
 shared base (config, errors, io, runs). A module may import its own layer and those below."""
 
 
