@@ -31,7 +31,8 @@ def main() -> None:
     from sadgs.config import TextEncoderConfig
     from sadgs.errors import input_error
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
-    from sadgs.evaluation.run_eval import ProtocolName, frames_to_cameras
+    from sadgs.config import ProtocolName
+    from sadgs.evaluation.run_eval import frames_to_cameras
     from sadgs.io import read_json
     from sadgs.priors.anchors import load_anchors, unit_vector
     from sadgs.priors.text_encoders import get_text_encoder

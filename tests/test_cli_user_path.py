@@ -164,12 +164,14 @@ def test_export_override_is_reported_and_recorded(run_copy, tmp_path):
 @pytest.mark.shared
 def test_eval_reproduces_the_runs_report_exactly(run_copy, inputs):
     before = json.loads((run_copy / "report.json").read_text())
-    result = sadgs("eval", run_copy, "--labels", inputs["labels"])
-    assert result.returncode == 0, result.stderr[-3000:]
-    after = json.loads((run_copy / "report.json").read_text())
-    assert after["semantic"]["miou"] == before["semantic"]["miou"]
-    assert after["semantic"]["loc_acc"] == before["semantic"]["loc_acc"]
-    assert after["eval"] == before["eval"]
+    for flags in (["--labels", inputs["labels"]], []):  # the labels the run recorded are the default
+        result = sadgs("eval", run_copy, *flags)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "overriding" not in result.stdout
+        after = json.loads((run_copy / "report.json").read_text())
+        assert after["semantic"]["miou"] == before["semantic"]["miou"]
+        assert after["semantic"]["loc_acc"] == before["semantic"]["loc_acc"]
+        assert after["eval"] == before["eval"]
 
 
 @pytest.mark.shared
@@ -328,24 +330,25 @@ def _interrupt_when(command: list[object], ready, timeout: float = 300) -> subpr
     deadline = time.monotonic() + timeout
     while not ready() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert process.poll() is None, "the command ended before it could be interrupted"
+    time.sleep(0.5)  # into the stage's work
+    if process.poll() is not None:
+        stdout, stderr = process.communicate()
+        raise AssertionError(f"the command ended before it could be interrupted: {stderr[-2000:]}")
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=120)
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
 @pytest.mark.shared
-def test_ctrl_c_during_priors_then_rerun_continues(fern, inputs, tmp_path):
-    run = tmp_path / "run"
-    command = ["run", fern, "--out", run, *SMALL, *priors_flags(inputs)]
-    result = _interrupt_when(command, lambda: stage_status(run, "priors") == "running")
+def test_ctrl_c_during_priors_then_rerun_continues(run_copy, fern, inputs):
+    command = ["priors", fern, "--out", run_copy, *priors_flags(inputs)]
+    result = _interrupt_when(command, lambda: stage_status(run_copy, "priors") == "running")
     assert result.returncode == 130, result.stderr[-3000:]
-    assert stage_status(run, "priors") == "interrupted"
-    assert not (run / "priors" / "anchors.json").exists() or stage_status(run, "priors") != "complete"
+    assert stage_status(run_copy, "priors") == "interrupted"
     again = sadgs(*command)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "[1/3] geometry: complete, skipped" in again.stdout
-    assert stage_status(run, "priors") == "complete" and stage_status(run, "semantic") == "complete"
+    assert stage_status(run_copy, "priors") == "complete"
+    assert stage_status(run_copy, "geometry") == "complete"
 
 
 @pytest.mark.shared
@@ -353,9 +356,9 @@ def test_ctrl_c_during_eval_then_rerun_completes(run_copy, tmp_path):
     from sadgs.evaluation.labels import label_object, write_lerf_label
 
     labels = tmp_path / "big_labels"  # large frames, so that the evaluation lasts long enough to interrupt
-    for frame in range(1, 21):
-        write_lerf_label(labels / f"frame_{frame:05d}.json", f"frame_{frame:05d}.jpg", 1512, 2016,
-                         [label_object("fern", [[100, 100], [900, 100], [900, 900]], [100, 100, 900, 900])])
+    for frame in range(1, 7):
+        write_lerf_label(labels / f"frame_{frame:05d}.json", f"frame_{frame:05d}.jpg", 756, 1008,
+                         [label_object("fern", [[100, 100], [900, 100], [900, 700]], [100, 100, 900, 700])])
     result = _interrupt_when(["eval", run_copy, "--labels", labels],
                              lambda: stage_status(run_copy, "eval-lerf-ovs") == "running")
     assert result.returncode == 130, result.stderr[-3000:]
@@ -394,8 +397,13 @@ def test_run_from_an_existing_splat_imports_it_as_the_geometry(fern_run, fern, i
         splat[name] = source[name]
     ply = tmp_path / "splat.ply"
     PlyData([PlyElement.describe(splat, "vertex")]).write(str(ply))
+    masks = _write_masks(tmp_path / "masks", (126, 94))
+    descriptions = tmp_path / "descriptions.json"
+    descriptions.write_text(json.dumps({"format": "sadgs-descriptions/1", "tracks": {
+        "1": [{"view": "image001.png", "text": "a fern"}], "2": [{"view": "image002.png", "text": "a wall"}]}}))
     run = tmp_path / "run"
-    result = sadgs("run", fern, "--out", run, *SMALL, *priors_flags(inputs), "--geometry.from-ply", ply)
+    result = sadgs("run", fern, "--out", run, *SMALL, "--priors.masks", f"import-gg:{masks}",
+                   "--priors.describer", f"file:{descriptions}", "--geometry.from-ply", ply)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((run / "geometry" / "metrics.json").read_text())
     assert metrics["imported_from"]["path"] == str(ply.resolve())

@@ -22,7 +22,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).parent / "evaluation"))
 from pipeline_eval_run import make_semantic_run, write_labels, write_scene  # noqa: E402
 
-from sadgs.config import PipelineConfig, RuntimeConfig, demo_preset  # noqa: E402
+from sadgs.config import EvaluationConfig, PipelineConfig, RuntimeConfig, demo_preset  # noqa: E402
 from sadgs.errors import SadgsError  # noqa: E402
 from sadgs.pipeline.run import check_free_disk, run_pipeline  # noqa: E402
 from sadgs.runs import RUN_FORMAT, RunFolder  # noqa: E402
@@ -221,10 +221,14 @@ def test_bad_input_fails_before_any_stage(complete, toy_scene, tmp_path):
     out = tmp_path / "run"
     cfg = tiny_config()
     labels = toy_scene / "label"
+
+    def scored_on(folder: Path, protocol: str = "lerf-ovs") -> PipelineConfig:
+        return dataclasses.replace(cfg, evaluation=EvaluationConfig(labels=folder, protocol=protocol))
+
     cases = [
         ((tmp_path / "nowhere", out, cfg), {}, "scene folder not found"),
-        ((toy_scene, out, cfg), {"labels": tmp_path / "no_labels"}, "labels folder not found"),
-        ((toy_scene, out, cfg), {"labels": labels, "protocol": "nope"}, "unknown protocol"),
+        ((toy_scene, out, scored_on(tmp_path / "no_labels")), {}, "labels folder not found"),
+        ((toy_scene, out, scored_on(labels, "nope")), {}, "unknown protocol"),
         ((toy_scene, out, cfg), {"queries": ("red mug", "  ")}, "empty query"),
         ((toy_scene, out, dataclasses.replace(cfg, runtime=RuntimeConfig(device="tpu"))), {}, "not a device"),
         ((toy_scene, out, dataclasses.replace(cfg, runtime=RuntimeConfig(device="cpu", backend="gsplat"))), {},
@@ -234,7 +238,7 @@ def test_bad_input_fails_before_any_stage(complete, toy_scene, tmp_path):
         ((toy_scene, out, dataclasses.replace(cfg, priors=dataclasses.replace(cfg.priors, describer="file:/nowhere.json"))),
          {}, "/nowhere.json"),
         ((write_scene(tmp_path / "bare"), out, cfg), {}, "no tracked masks in the capture"),
-        ((toy_scene, out, cfg), {"labels": labels_of_another_scene(tmp_path / "other_labels")},
+        ((toy_scene, out, scored_on(labels_of_another_scene(tmp_path / "other_labels"))), {},
          "labels frame index 99 but the scene has 10 cameras"),
     ]
     for args, kwargs, message in cases:
@@ -252,20 +256,24 @@ def test_eval_and_query_steps_run_once_per_settings(tmp_path, minilm_encoder, ca
     labels = write_labels(tmp_path / "labels")
     scene = tmp_path / "scene"
     recorded = RunFolder(run_dir).load_config()  # continuing a run starts from its config, as the CLI does
-    ran = run_pipeline(scene, run_dir, recorded, labels=labels, queries=("red mug",), progress=False)
+
+    def variant(frames: str = "all", temperature: float | None = None) -> PipelineConfig:
+        decoding = dataclasses.replace(recorded.decoding, temperature=temperature or recorded.decoding.temperature)
+        return dataclasses.replace(recorded, evaluation=EvaluationConfig(labels=labels, frames=frames), decoding=decoding)
+
+    ran = run_pipeline(scene, run_dir, variant(), queries=("red mug",), progress=False)
     assert list(ran) == ["query", "eval-lerf-ovs"]
     numbers = json.loads((run_dir / "report.json").read_text())
     assert numbers["semantic"]["loc_acc"] == 1.0
     assert json.loads((RunFolder(run_dir).query_dir("red mug") / "query.json").read_text())["temperature"] == 1.0
-    assert run_pipeline(scene, run_dir, recorded, labels=labels, queries=("red mug",), progress=False) == {}
-    assert list(run_pipeline(scene, run_dir, recorded, labels=labels, frames="test", progress=False)) == ["eval-lerf-ovs"]
+    assert RunFolder(run_dir).load_config().evaluation.labels == labels.resolve()  # recorded for `sadgs eval RUN`
+    assert run_pipeline(scene, run_dir, variant(), queries=("red mug",), progress=False) == {}
+    assert list(run_pipeline(scene, run_dir, variant("test"), progress=False)) == ["eval-lerf-ovs"]
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["summary"]["frames"] == 1
-    hotter = dataclasses.replace(recorded, decoding=dataclasses.replace(recorded.decoding, temperature=0.5))
-    ran = run_pipeline(scene, run_dir, hotter, labels=labels, frames="test", queries=("red mug",), progress=False)
+    ran = run_pipeline(scene, run_dir, variant("test", 0.5), queries=("red mug",), progress=False)
     assert list(ran) == ["query", "eval-lerf-ovs"]  # a new temperature redoes both
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["temperature"] == 0.5
-    assert list(run_pipeline(scene, run_dir, hotter, labels=labels, frames="test", queries=("green plant",),
-                             progress=False)) == ["query"]
+    assert list(run_pipeline(scene, run_dir, variant("test", 0.5), queries=("green plant",), progress=False)) == ["query"]
 
 
 def test_run_command_continues_a_run_from_its_recorded_config(complete, toy_scene, tmp_path, capsys):

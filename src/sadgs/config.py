@@ -13,6 +13,9 @@ from typing import Literal, Optional, Tuple
 
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
 PresetName = Literal["paper", "demo"]
+ProtocolName = Literal["lerf-ovs", "lerf-ovs-v2", "mip360-gags", "3d-ovs", "3d-ovs-v2"]
+"""The published protocols of `evaluation.protocols.PROTOCOLS`, spelled out so that `--protocol` lists them."""
+FrameSelection = Literal["all", "train", "test"]
 
 
 @dataclass
@@ -68,6 +71,37 @@ class DensifyConfig:
 
 
 @dataclass
+class TriangulationConfig:
+    """Sparse points from the known poses with COLMAP (pycolmap): SIFT on the CPU, matching, then COLMAP's
+    point triangulator with every pose held fixed. Used by `--geometry.init triangulate` (and `auto` on a
+    capture without points) and by `sadgs points`; everything goes to RUN/points/."""
+
+    max_image_size: int = 1000
+    """SIFT runs on the training images shrunk so that their longer side is at most this many pixels (never
+    enlarged); the points are found at this working resolution."""
+    max_features: int = 4096
+    """SIFT features kept per image (the strongest)."""
+    matching: Literal["auto", "exhaustive", "sequential", "frustum"] = "auto"
+    """Which image pairs are matched: `exhaustive` (all), `sequential` (each image with the next `neighbors`
+    in name order, like COLMAP's sequential matcher), `frustum` (each image with the `neighbors` images whose
+    view frustums, computed from the known poses, overlap it most). `auto`: exhaustive when that is no more
+    pairs than the frustum rule (at most 2·neighbors + 1 images), sequential when the name order is a camera
+    path (each image's successor is among its `neighbors` most overlapping), otherwise frustum."""
+    neighbors: int = 10
+    """Partners per image for `sequential` and `frustum` (COLMAP's sequential matcher overlaps 10)."""
+    min_points: int = 100
+    """Fewer triangulated points than this (a textureless scene): frustum samples are added to them, with a
+    one-line warning."""
+    max_epipolar_error: float = 4.0
+    """The median distance (pixels at the working resolution) of the matched features from the epipolar lines
+    that the known poses predict, above which poses and images disagree (a one-line error). 4 px is COLMAP's
+    two-view RANSAC threshold: matches it verified lie within it of their own two-view geometry."""
+
+
+InitName = Literal["auto", "sparse", "triangulate", "frustum", "random"]
+
+
+@dataclass
 class GeometryConfig:
     """RGB 3DGS training (paper: 30k iterations with the 3DGS defaults)."""
 
@@ -76,10 +110,21 @@ class GeometryConfig:
     sh_degree_interval: int = 1000
     """Raise the active SH degree by one every this many iterations."""
     ssim_lambda: float = 0.2
+    init: InitName = "auto"
+    """Where the initial Gaussians come from: `sparse` (the capture's own points; an error without them),
+    `triangulate` (points triangulated from the known poses into RUN/points/, see `triangulation`; frustum
+    samples are added when too few are found), `frustum` (points along the training cameras' rays between
+    their near and far bounds, coloured by the pixels), `random` (uniform in the box around the cameras, kept
+    where a camera sees them). `auto`: `sparse` when the capture has points, else `triangulate`."""
     init_opacity: float = 0.1
     init_knn: int = 3
     init_random_points: int = 100_000
-    """Points drawn inside the cameras' view bounds when the scene has no sparse points."""
+    """Points drawn by the `random` and `frustum` initialisations (and the frustum top-up of too few
+    triangulated points), at most `init_max_share` of the Gaussian cap."""
+    init_max_share: float = 0.5
+    """The initial Gaussians are at most this share of `densify.max_gaussians` (a random subset beyond it), so
+    densification can at least double them: at or above the cap it never acts."""
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     lr_means: float = 1.6e-4
     """Multiplied by the scene extent; decays exponentially to `lr_means_final` times the extent."""
     lr_means_final: float = 1.6e-6
@@ -188,6 +233,18 @@ class QueryConfig:
     min_opacity: float = 0.05
     """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
     any render, so their features get almost no gradient and carry no evidence."""
+
+
+@dataclass
+class EvaluationConfig:
+    """What a run is scored on: its labels, the protocol and which labelled frames count."""
+
+    labels: Optional[Path] = None
+    """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder; none = the run is not evaluated."""
+    protocol: ProtocolName = "lerf-ovs"
+    """The published protocol to score with (see the README's "Evaluation protocols")."""
+    frames: FrameSelection = "all"
+    """Which labelled frames to score: all, or only those whose camera is a train or test view."""
 
 
 @dataclass
@@ -307,6 +364,7 @@ class PipelineConfig:
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
     decoding: DecodingConfig = field(default_factory=DecodingConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
 
 

@@ -128,8 +128,8 @@ class RunFolder:
         self.root.mkdir(parents=True, exist_ok=True)
         record = StageRecord(self, name)
         start = time.time()
-        self.mark(name, "running", started=time.strftime("%Y-%m-%dT%H:%M:%S"))
-        try:
+        try:  # an interrupt that lands while "running" is written still marks the stage interrupted
+            self.mark(name, "running", started=time.strftime("%Y-%m-%dT%H:%M:%S"))
             yield record
         except KeyboardInterrupt:
             self.mark(name, "interrupted", seconds=round(time.time() - start, 3))

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-from sadgs.evaluation.run_eval import ProtocolName
+from sadgs.config import ProtocolName
 
 
 @dataclass

@@ -20,7 +20,15 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, Sequence
 import numpy as np
 import tyro
 
-from sadgs.config import DecodingConfig, PipelineConfig, RuntimeConfig, SweepConfig
+from sadgs.config import (
+    DecodingConfig,
+    EvaluationConfig,
+    FrameSelection,
+    PipelineConfig,
+    ProtocolName,
+    RuntimeConfig,
+    SweepConfig,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -32,9 +40,7 @@ if TYPE_CHECKING:
     from sadgs.query.field import SemanticField
     from sadgs.scene.types import Camera, Scene
 
-FrameSelection = Literal["all", "train", "test"]
-ProtocolName = Literal["lerf-ovs", "lerf-ovs-v2", "mip360-gags", "3d-ovs", "3d-ovs-v2"]
-"""The keys of `evaluation.protocols.PROTOCOLS`, spelled out so that `--protocol` lists its choices."""
+
 
 
 def eval_stage_name(protocol: str) -> str:
@@ -263,28 +269,27 @@ def evaluate_run(
 class EvalCommand:
     """Score a run's semantic field with a published protocol: render the label frames, decode relevancy per
     labelled query with the run's temperature and canonical phrases, score; optionally sweep T and the mask
-    threshold."""
+    threshold. Labels, protocol and frames default to those the run was evaluated with."""
 
     run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
-    labels: Path
-    """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder."""
-    protocol: ProtocolName = "lerf-ovs"
-    """The published protocol to score with (see the README's "Evaluation protocols")."""
-    frames: FrameSelection = "all"
-    """Which labelled frames to score: all, or only those whose camera is a train or test view."""
     sweep: bool = False
     """Also score mIoU over the grid --sweep-grid.temperatures × --sweep-grid.mask-thresholds."""
     sweep_grid: SweepConfig = field(default_factory=SweepConfig)
+    evaluation: Annotated[EvaluationConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EvaluationConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     decoding: DecodingConfig = field(default_factory=DecodingConfig)
 
     def run(self) -> int:
         from sadgs.config import with_sections
+        from sadgs.errors import SadgsError
         from sadgs.runs import RunFolder
 
         cfg = with_sections(RunFolder(self.run_dir).load_config(), self)
-        summary = evaluate_run(self.run_dir, self.protocol, self.labels, self.frames, cfg,
+        evaluation = cfg.evaluation
+        if evaluation.labels is None:
+            raise SadgsError(f"{self.run_dir}: the run has no evaluation labels recorded (pass --labels DIR)")
+        summary = evaluate_run(self.run_dir, evaluation.protocol, evaluation.labels, evaluation.frames, cfg,
                                sweep=self.sweep_grid if self.sweep else None)
         print((self.run_dir / "eval" / f"{summary['protocol']}.md").read_text())
         if "sweep" in summary:

@@ -132,7 +132,7 @@ def run_bench(
     for seed in range(seeds):
         base = RunFolder(Path(out) / f"seed_{seed}")
         scene_dir, labels = ensure_scene(base, spec, seed, progress)
-        seed_cfg = demo_config(scene_dir, cfg)
+        seed_cfg = demo_config(scene_dir, labels, cfg)
         print(f"sadgs bench: seed {seed}: geometry and priors", flush=True)
         seconds[str(seed)] = run_pipeline(scene_dir, base.root, seed_cfg, progress=progress,
                                           stop_after="priors")
@@ -141,8 +141,7 @@ def run_bench(
             run = variant_folder(base, name)
             print(f"sadgs bench: seed {seed}: {name}", flush=True)
             variant_cfg = dataclasses.replace(seed_cfg, semantic=VARIANTS[name](seed_cfg.semantic))
-            ran = run_pipeline(scene_dir, run.root, variant_cfg, labels=labels, protocol="lerf-ovs", frames="test",
-                               progress=progress)
+            ran = run_pipeline(scene_dir, run.root, variant_cfg, progress=progress)
             seconds[str(seed)].update({f"{name}: {k}": v for k, v in ran.items()})
             per_seed[str(seed)][name] = variant_numbers(run)
     table, summary = bench_table(per_seed, variants)

@@ -55,11 +55,13 @@ def ensure_scene(run: RunFolder, spec_path: Optional[Path], seed: int, progress:
     return scene_dir, scene_dir / "label" / spec.scene
 
 
-def demo_config(scene_dir: Path, base: PipelineConfig) -> PipelineConfig:
-    """Priors come from the scene's simulated tracker masks and noisy descriptions."""
+def demo_config(scene_dir: Path, labels: Path, base: PipelineConfig) -> PipelineConfig:
+    """Priors come from the scene's simulated tracker masks and noisy descriptions; the held-out views are
+    scored on its LERF-OVS labels."""
     priors = dataclasses.replace(base.priors, masks=f"import-gg:{scene_dir / 'object_mask'}",
                                  describer=f"file:{scene_dir / 'descriptions.json'}")
-    return dataclasses.replace(base, priors=priors)
+    evaluation = dataclasses.replace(base.evaluation, labels=labels, protocol="lerf-ovs", frames="test")
+    return dataclasses.replace(base, priors=priors, evaluation=evaluation)
 
 
 def run_demo(
@@ -77,8 +79,7 @@ def run_demo(
 
     run = RunFolder(out)
     scene_dir, labels = ensure_scene(run, spec, seed, progress)
-    run_pipeline(scene_dir, out, demo_config(scene_dir, cfg), labels=labels, protocol="lerf-ovs", frames="test",
-                 queries=queries, progress=progress)
+    run_pipeline(scene_dir, out, demo_config(scene_dir, labels, cfg), queries=queries, progress=progress)
     return read_json(run.root / "report.json")
 
 

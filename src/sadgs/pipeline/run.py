@@ -20,6 +20,7 @@ from sadgs.config import (
     AnchorConfig,
     DataConfig,
     DecodingConfig,
+    EvaluationConfig,
     GeometryConfig,
     PipelineConfig,
     PresetName,
@@ -30,7 +31,6 @@ from sadgs.config import (
     TextEncoderConfig,
     with_sections,
 )
-from sadgs.evaluation.run_eval import FrameSelection, ProtocolName
 from sadgs.runs import RunFolder
 from sadgs.runtime import Runtime
 
@@ -102,8 +102,7 @@ def check_free_disk(run: RunFolder, needed: int) -> None:
                           f"{needed / 2**30:.2f} GiB", "free some space or pass another --out")
 
 
-def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, *, labels: Optional[Path], protocol: str,
-              frames: FrameSelection, queries: Sequence[str]) -> PipelineConfig:
+def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, queries: Sequence[str]) -> PipelineConfig:
     """Everything that can be checked before the first stage starts: the capture, an imported PLY, the priors'
     specs and files, the text encoder, the labels, the queries and the free disk. Returns the config with the
     priors' specs resolved to paths (what config.json records)."""
@@ -121,8 +120,9 @@ def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, *, labels: Option
         load_ply(cfg.geometry.from_ply)
     if not run.is_complete("priors"):
         cfg = dataclasses.replace(cfg, priors=preflight_priors(cfg.priors, scene, cfg.text_encoder))
-    if labels is not None:
-        check_labels(protocol, Path(labels), scene, frames)
+    evaluation = cfg.evaluation
+    if evaluation.labels is not None:
+        check_labels(evaluation.protocol, Path(evaluation.labels), scene, evaluation.frames)
     if not run.is_complete("semantic"):
         check_free_disk(run, estimated_run_bytes(scene, cfg))
     return cfg
@@ -167,11 +167,12 @@ def queries_complete(run: RunFolder, queries: Sequence[str], cfg: PipelineConfig
             and metrics.get("relevancy_threshold") == cfg.query.relevancy_threshold)
 
 
-def eval_complete(run: RunFolder, protocol: str, labels: Path, frames: str, cfg: PipelineConfig) -> bool:
+def eval_complete(run: RunFolder, cfg: PipelineConfig) -> bool:
     """Complete, and made from the same labels, frame selection and temperature (otherwise it is redone)."""
     from sadgs.evaluation.run_eval import eval_stage_name
 
-    name = eval_stage_name(protocol)
+    labels, frames = cfg.evaluation.labels, cfg.evaluation.frames
+    name = eval_stage_name(cfg.evaluation.protocol)
     if not run.is_complete(name):
         return False
     metrics = run.manifest()["stages"][name].get("metrics", {})
@@ -184,9 +185,6 @@ def run_pipeline(
     out: Path,
     cfg: PipelineConfig,
     *,
-    labels: Optional[Path] = None,
-    protocol: str = "lerf-ovs",
-    frames: FrameSelection = "all",
     queries: Sequence[str] = (),
     progress: bool = True,
     stop_after: Optional[str] = None,
@@ -205,14 +203,16 @@ def run_pipeline(
     data, run = Path(data), RunFolder(out)
     if not data.is_dir():
         raise input_error(data, "scene folder not found", "pass a COLMAP, LLFF or transforms.json scene folder")
+    labels = cfg.evaluation.labels
     if labels is not None:
-        get_protocol(protocol)
+        get_protocol(cfg.evaluation.protocol)
         if not Path(labels).is_dir():
             raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
+        cfg = dataclasses.replace(cfg, evaluation=dataclasses.replace(cfg.evaluation, labels=Path(labels).resolve()))
     run.check_scene(data)
     runtime = start_runtime(cfg.runtime)
     cfg = prepare_config(run, cfg, data)
-    cfg = preflight(data, run, cfg, labels=labels, protocol=protocol, frames=frames, queries=queries)
+    cfg = preflight(data, run, cfg, queries)
     run.save_config(cfg)
     if not run.manifest().get("data"):
         run.set_data(data)
@@ -225,9 +225,11 @@ def run_pipeline(
     if queries:
         steps.append(("query", lambda: run_queries(run, queries, cfg, runtime), lambda: queries_complete(run, queries, cfg)))
     if labels is not None:
-        steps.append((eval_stage_name(protocol),
-                      lambda: evaluate_run(run.root, protocol, Path(labels), frames, cfg, runtime, progress=progress),
-                      lambda: eval_complete(run, protocol, Path(labels), frames, cfg)))
+        evaluation = cfg.evaluation
+        steps.append((eval_stage_name(evaluation.protocol),
+                      lambda: evaluate_run(run.root, evaluation.protocol, Path(evaluation.labels), evaluation.frames, cfg,
+                                           runtime, progress=progress),
+                      lambda: eval_complete(run, cfg)))
     if stop_after is not None and stop_after not in [s[0] for s in steps]:
         raise SadgsError(f"unknown stage {stop_after!r} to stop after (stages: {', '.join(s[0] for s in steps)})")
     seconds: dict[str, float] = {}
@@ -258,12 +260,8 @@ class RunCommand:
     """Capture folder (COLMAP, LLFF or transforms.json)."""
     out: Path
     """Run folder (created, or resumed when it exists: then its recorded config is the starting point)."""
-    labels: Optional[Path] = None
-    """Evaluation labels (LERF-OVS frame_*.json folder or 3D-OVS scene); no evaluation without them."""
-    protocol: ProtocolName = "lerf-ovs"
-    """Evaluation protocol (with --labels)."""
-    frames: FrameSelection = "all"
-    """Labelled frames to score: all, or those whose camera is a train or test view."""
+    evaluation: Annotated[EvaluationConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EvaluationConfig)
+    """--labels, --protocol and --frames: what the run is scored on (no evaluation without --labels)."""
     queries: Annotated[tuple[str, ...], tyro.conf.arg(metavar="TEXT")] = ()
     """Texts to query after training (relevancy maps, masks and overlays of the test views)."""
     preset: PresetName = "paper"
@@ -282,7 +280,6 @@ class RunCommand:
         from sadgs.config import preset
 
         cfg = with_sections(preset(self.preset), self)
-        run_pipeline(self.scene, self.out, cfg, labels=self.labels, protocol=self.protocol, frames=self.frames,
-                     queries=self.queries)
+        run_pipeline(self.scene, self.out, cfg, queries=self.queries)
         print(f"report: {self.out / 'report.md'}")
         return 0
