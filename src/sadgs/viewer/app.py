@@ -94,7 +94,7 @@ class ViewerApp:
             wxyz, position = pose(camera)
             handle = scene.add_camera_frustum(
                 f"/cameras/{camera.name.replace('/', '_')}", fov=vertical_fov(camera), aspect=camera.width / camera.height,
-                scale=0.06 * self.extent, thickness=1.5, thickness_units="screen", wxyz=wxyz, position=position,
+                scale=0.03 * self.extent, thickness=1.5, thickness_units="screen", wxyz=wxyz, position=position,
                 color=TEST_COLOUR if camera.split == "test" else TRAIN_COLOUR, cast_shadow=False, receive_shadow=False,
             )
             handle.on_click(self._jump_handler(camera))
@@ -142,6 +142,9 @@ class ViewerApp:
                     button = gui.add_button(obj.name, hint="kept: " + "; ".join(obj.kept) if obj.kept else None)
                     button.on_click(self._object_handler(index))
                     self.object_buttons.append(button)
+        self.show_cameras = gui.add_checkbox("Show cameras", initial_value=True,
+                                             hint="training cameras grey, held-out orange; click one to look through it")
+        self.show_cameras.on_update(lambda event: self._show_cameras(self.show_cameras.value))
         with gui.add_folder("Clicked"):
             self.clicked = gui.add_markdown("Click a splat to see what it is, or a camera to look through it.")
         with gui.add_folder("2D view"):
@@ -222,6 +225,10 @@ class ViewerApp:
         self.server.flush()
         self.timings["colour_ms"] = (coloured - start) * 1e3
         self.timings["send_ms"] = (time.perf_counter() - coloured) * 1e3
+
+    def _show_cameras(self, visible: bool) -> None:
+        for frustum in self.frustums:
+            frustum.visible = visible
 
     def _export(self) -> None:
         path, count = self.session.export_selection()

@@ -68,7 +68,7 @@ def view_from(camera: Camera, centre: np.ndarray, up: np.ndarray) -> View:
     return View(position=position.copy(), look_at=position + forward * distance, up=up, fov=vertical_fov(camera))
 
 
-PULL_BACK = 1.3
+PULL_BACK = 1.5
 """The first view stands this much farther from the centre than the first training camera: the capture's
 framing with a margin, and outside that camera's frustum."""
 
