@@ -3,8 +3,10 @@
 For each size (default 10k, 100k, 1M Gaussians) a synthetic field (random means, 16-d features and φ; the
 real MiniLM encoder, the demo preset's T = 1 and threshold 0.6) is served by the real viewer, and a query is
 what the panel's Find button does: encode the text, one folded pass over all Gaussians, recolour, pack the
-RGBA words into viser's splat buffer, queue it and flush (`ms_query`, with its parts `ms_decode`, `ms_colour`
-and `ms_send`). Every repeat asks a new text, so the text encoder runs each time. Serialising the buffer onto
+RGBA words into viser's splat buffer, queue it and flush (`ms_query`, median over the repeats, with its parts
+`ms_encode`, `ms_relevancy`, `ms_colour` and `ms_send`; `ms_query_min` is the fastest repeat, the closest to
+an idle machine when other jobs share the cores: `load_1min` says how busy it was). Every repeat asks a new
+text, so the text encoder runs each time. Serialising the buffer onto
 a browser's websocket happens after that, on viser's event loop: `--run` measures it end to end.
 
 With `--run RUN` (a demo run) and Debian's chromium it also opens the viewer in headless Chromium
@@ -19,10 +21,13 @@ screenshot; `--screenshot F.png` saves the page after the query.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from io import BytesIO
@@ -79,15 +84,18 @@ def synthetic_session(n: int, root: Path) -> Any:
 def time_queries(app: Any, repeats: int) -> dict[str, float]:
     """Median milliseconds of `repeats` Find presses, each with a text the encoder has not seen."""
     app.submit(QUERIES[-1])  # warm-up: allocations, kernels
-    parts: dict[str, list[float]] = {"ms_query": [], "ms_decode": [], "ms_colour": [], "ms_send": []}
+    parts: dict[str, list[float]] = {"ms_query": [], "ms_encode": [], "ms_relevancy": [], "ms_colour": [], "ms_send": []}
     for text in QUERIES[:repeats]:
         start = time.perf_counter()
         assert app.submit(text) is not None
         parts["ms_query"].append((time.perf_counter() - start) * 1e3)
-        parts["ms_decode"].append(app.timings["decode_ms"])
+        parts["ms_encode"].append(app.session.timings["encode_ms"])
+        parts["ms_relevancy"].append(app.session.timings["relevancy_ms"])
         parts["ms_colour"].append(app.timings["colour_ms"])
         parts["ms_send"].append(app.timings["send_ms"])
-    return {k: round(statistics.median(v), 1) for k, v in parts.items()}
+    figures = {k: round(statistics.median(v), 1) for k, v in parts.items()}
+    figures["ms_query_min"] = round(min(parts["ms_query"]), 1)
+    return figures
 
 
 def wait_until(condition: Callable[[], Any], timeout: float) -> Any:
@@ -115,7 +123,8 @@ def browser_figures(run: Path, screenshot: Optional[Path], viewport: tuple[int, 
         return {"browser": "skipped: chromium is not installed (apt-get install -y chromium)"}
     cfg = RunFolder(run).load_config()
     session = ViewerSession.open(run, cfg, start_runtime(cfg.runtime))
-    app = start_viewer(session, "127.0.0.1", 0)
+    with contextlib.redirect_stdout(sys.stderr):
+        app = start_viewer(session, "127.0.0.1", 0)
     width, height = viewport
 
     def shot(page: Any) -> np.ndarray:
@@ -148,8 +157,9 @@ def browser_figures(run: Path, screenshot: Optional[Path], viewport: tuple[int, 
                 Image.open(BytesIO(page.screenshot())).convert("RGB").quantize(colors=192).save(screenshot, optimize=True)
             browser.close()
     finally:
-        app.stop()
-    return {"run": str(run), "gaussians": len(session.splats), "viewport": f"{width}x{height}",
+        with contextlib.redirect_stdout(sys.stderr):
+            app.stop()
+    return {"run": str(run), "load_1min": os.getloadavg()[0], "gaussians": len(session.splats), "viewport": f"{width}x{height}",
             "ms_first_frame": round(first_frame), "ms_query_to_pixels": round(to_pixels),
             "ms_per_frame": round(1000.0 / max(frames_per_s, 1e-3)),
             "webgl": "SwiftShader (software)", "screenshot": str(screenshot) if screenshot else None}
@@ -169,12 +179,14 @@ def main() -> None:
     for n in args.sizes:
         with tempfile.TemporaryDirectory() as tmp:
             session = synthetic_session(n, Path(tmp))
-            app = start_viewer(session, "127.0.0.1", 0)
+            with contextlib.redirect_stdout(sys.stderr):  # viser prints its address box: keep stdout JSON
+                app = start_viewer(session, "127.0.0.1", 0)
             try:
                 figures = time_queries(app, args.repeats)
             finally:
-                app.stop()
-        print(json.dumps({"gaussians": n, **figures, "threads": torch.get_num_threads(),
+                with contextlib.redirect_stdout(sys.stderr):
+                    app.stop()
+        print(json.dumps({"gaussians": n, **figures, "threads": torch.get_num_threads(), "load_1min": os.getloadavg()[0],
                           "sent": "queued in viser's buffer and flushed, no browser connected"}), flush=True)
     if args.run is not None:
         print(json.dumps(browser_figures(args.run, args.screenshot, tuple(args.viewport))), flush=True)

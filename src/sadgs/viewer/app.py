@@ -9,6 +9,7 @@ GUI state is shared by every browser tab that is open, as in any viser app.
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import socket
 import time
@@ -51,7 +52,7 @@ def check_port(host: str, port: int) -> None:
         try:
             probe.bind(address)
         except OSError as exc:
-            if exc.errno == 98:  # EADDRINUSE
+            if exc.errno == errno.EADDRINUSE:
                 raise SadgsError(f"--port {port}: {host}:{port} is already in use (stop the program using it, "
                                  f"or pass another --port, e.g. --port {port + 1})") from None
             raise SadgsError(f"--host {host} --port {port}: cannot listen there ({exc.strerror}; "

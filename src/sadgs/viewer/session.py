@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +90,8 @@ class ViewerSession:
         self.relevancy: Optional[np.ndarray] = None
         self._folded: Optional[FoldedQuery] = None
         self._object_relevancy: Optional[np.ndarray] = None
+        self.timings: dict[str, float] = {}
+        """Milliseconds of the last text query: encode (text encoder + folding), relevancy (all Gaussians)."""
         self.lock = threading.RLock()
 
     # ---- opening a run --------------------------------------------------------------------------
@@ -137,8 +140,12 @@ class ViewerSession:
         """Relevancy of every Gaussian to a text (one folded pass); an empty or long text is a SadgsError."""
         field = self._require_field()
         text = check_query(text)
+        start = time.perf_counter()
         folded = field.folded([text])
-        return self._show(text, folded, field.gaussian_relevancy(folded)[0])
+        encoded = time.perf_counter()
+        relevancy = field.gaussian_relevancy(folded)[0]
+        self.timings = {"encode_ms": (encoded - start) * 1e3, "relevancy_ms": (time.perf_counter() - encoded) * 1e3}
+        return self._show(text, folded, relevancy)
 
     def highlight_object(self, index: int) -> QueryResult:
         """Relevancy of every Gaussian to one object's anchor, the vector the field was trained towards."""
