@@ -5,8 +5,9 @@ real MiniLM encoder, the demo preset's T = 1 and threshold 0.6) is served by the
 what the panel's Find button does: encode the text, one folded pass over all Gaussians, recolour, pack the
 RGBA words into viser's splat buffer, queue it and flush (`ms_query`, median over the repeats, with its parts
 `ms_encode`, `ms_relevancy`, `ms_colour` and `ms_send`; `ms_query_min` is the fastest repeat, the closest to
-an idle machine when other jobs share the cores: `load_1min` says how busy it was). Every repeat asks a new
-text, so the text encoder runs each time. Serialising the buffer onto
+an idle machine when other jobs share the cores: `load_1min` says how busy it was; `ms_relevancy_1thread`
+is the relevancy pass on one thread, which other jobs disturb least). Every repeat asks a new text, so the
+text encoder runs each time. Serialising the buffer onto
 a browser's websocket happens after that, on viser's event loop: `--run` measures it end to end.
 
 With `--run RUN` (a demo run) and Debian's chromium it also opens the viewer in headless Chromium
@@ -95,7 +96,25 @@ def time_queries(app: Any, repeats: int) -> dict[str, float]:
         parts["ms_send"].append(app.timings["send_ms"])
     figures = {k: round(statistics.median(v), 1) for k, v in parts.items()}
     figures["ms_query_min"] = round(min(parts["ms_query"]), 1)
+    figures["ms_relevancy_1thread"] = round(one_thread_relevancy_ms(app.session), 1)
     return figures
+
+
+def one_thread_relevancy_ms(session: Any, repeats: int = 3) -> float:
+    """The per-Gaussian relevancy on one thread (fastest of `repeats`): other jobs on a shared machine slow a
+    2-thread OpenMP pass far more than they slow one thread, so this is the figure to compare between runs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        folded = session.field.folded([QUERIES[0]])
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            session.field.gaussian_relevancy(folded)
+            times.append((time.perf_counter() - start) * 1e3)
+        return min(times)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def wait_until(condition: Callable[[], Any], timeout: float) -> Any:
