@@ -81,3 +81,24 @@ def test_segment_and_localize() -> None:
     np.testing.assert_array_equal(segment(rel, 0.5), rel > 0.5)
     means = np.arange(12, dtype=np.float32).reshape(4, 3)
     np.testing.assert_array_equal(localize_3d(np.array([0.1, 0.7, 0.3, 0.2]), means), [3, 4, 5])
+
+
+def test_query_independent_part_gives_the_same_relevancy_for_every_query():
+    """The viewer's fast path: 1/‖φ‖ and the canonical dots once, then one hidden layer and one dot per query."""
+    import torch
+
+    from sadgs.query.relevancy import FoldedQuery
+    from sadgs.semantic.head import ProjectionHead
+
+    torch.manual_seed(0)
+    head = ProjectionHead(16, 128, 32)
+    features = torch.randn(5000, 16)
+    canonical = torch.nn.functional.normalize(torch.randn(4, 32), dim=-1)
+    first = FoldedQuery(head, torch.nn.functional.normalize(torch.randn(32), dim=0), canonical, 0.1)
+    known = first.query_independent(features)
+    for temperature in (0.1, 1.0):
+        several = FoldedQuery(head, torch.nn.functional.normalize(torch.randn(3, 32), dim=-1), canonical, temperature)
+        assert known.serves(several)
+        torch.testing.assert_close(several.decode_with(features, known), several(features), rtol=1e-5, atol=1e-6)
+    other = FoldedQuery(head, torch.randn(32), torch.randn(4, 32), 0.1)
+    assert not known.serves(other)

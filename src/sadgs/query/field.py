@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -20,7 +20,7 @@ from sadgs.config import PipelineConfig, TextEncoderConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.gaussians.model import Gaussians
 from sadgs.priors.text_encoders import TextEncoder, get_text_encoder
-from sadgs.query.relevancy import FoldedQuery
+from sadgs.query.relevancy import FoldedQuery, QueryIndependent
 from sadgs.runs import RunFolder, text_cache_dir
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
@@ -53,6 +53,7 @@ class SemanticField:
     cfg: PipelineConfig
     """The run's config (with this command's overrides): decoding, query and text-encoder sections."""
     runtime: Runtime
+    _query_independent: Optional[QueryIndependent] = field(default=None, repr=False)
 
     @property
     def device(self) -> torch.device:
@@ -140,10 +141,12 @@ class SemanticField:
         return rel if not folded.single else rel[None]
 
     def gaussian_relevancy(self, folded: FoldedQuery) -> torch.Tensor:
-        """(Q, N) relevancy of φ(f_i) per Gaussian; Gaussians below `min_opacity` get 0."""
+        """(Q, N) relevancy of φ(f_i) per Gaussian; Gaussians below `min_opacity` get 0. The query-independent
+        part is computed once per field, so each further query costs one hidden layer and one dot."""
         features = self.gaussians.features
-        rel = folded(features)
-        rel = rel if not folded.single else rel[None]
+        if self._query_independent is None or not self._query_independent.serves(folded):
+            self._query_independent = folded.query_independent(features)
+        rel = folded.decode_with(features, self._query_independent)
         opaque = self.gaussians.opacities >= self.cfg.query.min_opacity
         return rel * opaque[None].to(rel.dtype)
 

@@ -11,6 +11,8 @@ vectors and the norm into a 128×128 quadratic form replaces the 128→D layer (
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from typing import Union
 
 import numpy as np
@@ -62,6 +64,19 @@ def relevancy_full(head: ProjectionHead, features: ArrayLike, query: ArrayLike, 
     return out.reshape(f.shape[:-1])
 
 
+@dataclass(frozen=True)
+class QueryIndependent:
+    """Per feature row: 1/‖φ(f)‖ and the dots of φ(f) with the canonical phrases (before normalisation)."""
+
+    inverse_norm: torch.Tensor
+    canonical_dots: torch.Tensor
+    canonical_folded: torch.Tensor
+    """The canonical phrases' folded vectors these dots were made with (a different set needs new dots)."""
+
+    def serves(self, folded: "FoldedQuery") -> bool:
+        return torch.equal(self.canonical_folded, folded.folded[:, folded.n_queries :])
+
+
 class FoldedQuery:
     """φ's last layer folded into the query and canonical vectors, and the norm into a quadratic form.
 
@@ -93,10 +108,36 @@ class FoldedQuery:
     def _decode(self, flat: torch.Tensor) -> torch.Tensor:
         h = self.head.hidden(flat)  # (n, H)
         dots = torch.addmm(self.offsets, h, self.folded)  # (n, Q + C)
-        norm2 = ((h @ self.gram) * h).sum(-1) + h @ self.linear + self.constant
-        scale = norm2.clamp_min(1e-24).rsqrt() / self.temperature  # normalising f divides every dot by ‖φ‖
+        scale = self._inverse_norm(h) / self.temperature  # normalising f divides every dot by ‖φ‖
         q_dots, c_dots = dots[:, : self.n_queries], dots[:, self.n_queries :]
         return _margin_to_relevancy(q_dots, c_dots[:, None, :], scale[:, None]).T  # (Q, n)
+
+    def _inverse_norm(self, h: torch.Tensor) -> torch.Tensor:
+        norm2 = ((h @ self.gram) * h).sum(-1) + h @ self.linear + self.constant
+        return norm2.clamp_min(1e-24).rsqrt()
+
+    @torch.no_grad()
+    def query_independent(self, features: torch.Tensor) -> "QueryIndependent":
+        """What does not depend on the query text for a fixed set of features: 1/‖φ(f)‖ (the 128×128
+        quadratic form, most of the work) and the canonical phrases' dots. Many queries over the same
+        Gaussians (the viewer) then cost one hidden layer and one dot each."""
+        inverse_norms, canonical = [], []
+        for i in range(0, len(features), CHUNK):
+            h = self.head.hidden(features[i : i + CHUNK])
+            inverse_norms.append(self._inverse_norm(h))
+            canonical.append(torch.addmm(self.offsets[self.n_queries :], h, self.folded[:, self.n_queries :]))
+        return QueryIndependent(torch.cat(inverse_norms), torch.cat(canonical), self.folded[:, self.n_queries :].clone())
+
+    @torch.no_grad()
+    def decode_with(self, features: torch.Tensor, known: "QueryIndependent") -> torch.Tensor:
+        """(Q, n) relevancy of the same features as `query_independent` saw, with its canonical phrases."""
+        out = []
+        for i in range(0, len(features), CHUNK):
+            h = self.head.hidden(features[i : i + CHUNK])
+            q_dots = torch.addmm(self.offsets[: self.n_queries], h, self.folded[:, : self.n_queries])
+            scale = known.inverse_norm[i : i + CHUNK] / self.temperature
+            out.append(_margin_to_relevancy(q_dots, known.canonical_dots[i : i + CHUNK, None, :], scale[:, None]).T)
+        return torch.cat(out, dim=1)
 
     def __call__(self, features: ArrayLike) -> torch.Tensor:
         param = self.folded
