@@ -59,7 +59,7 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
     run.save_config(dataclasses.replace(pipeline, data=data_cfg, geometry=cfg))
 
     with run.stage(STAGE) as rec:
-        trainer = GeometryTrainer(scene, cfg, data_cfg, runtime)
+        trainer = GeometryTrainer(scene, cfg, data_cfg, runtime, points_run=run, progress=progress)
         if state is not None:
             trainer.load_state_dict(state, checkpoint_path)
         trainer.train(checkpoint_path=checkpoint_path, on_step=on_step, progress=progress)
@@ -87,6 +87,7 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
             "backend": trainer.backend_used,
             "device": str(runtime.device),
             "resolution": [scene.cameras[0].width, scene.cameras[0].height],
+            "init": trainer.init_report,
             "views": evaluation["views"],
         }
         metrics_path = stage_dir / "metrics.json"

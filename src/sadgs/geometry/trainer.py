@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
@@ -26,7 +27,7 @@ from sadgs.errors import SadgsError, input_error
 from sadgs.gaussians.model import Gaussians, num_sh_bases
 from sadgs.geometry.densify import make_strategy, reset_opacity, reset_opacity_due
 from sadgs.geometry.images import ImageCache
-from sadgs.geometry.init import initial_gaussians
+from sadgs.geometry.init import gaussians_from_points, seed_points
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.io import atomic_path
 from sadgs.runtime import Runtime
@@ -79,7 +80,10 @@ class _InterruptRequest:
 class GeometryTrainer:
     """Holds the Gaussians, their optimizers and the densification state of one geometry run."""
 
-    def __init__(self, scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, runtime: Runtime):
+    def __init__(self, scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, runtime: Runtime, *,
+                 points_run: Optional[Any] = None, progress: bool = True):
+        """`points_run`: the `sadgs.runs.RunFolder` whose RUN/points/ keeps (and offers again) points
+        triangulated for the initialisation; without it they are triangulated in a temporary folder."""
         from sadgs.render import camera_tensors
 
         self.scene = scene
@@ -98,7 +102,11 @@ class GeometryTrainer:
         self.extent = float(scene.extent)
 
         torch.manual_seed(cfg.seed)
-        g = initial_gaussians(scene, cfg.sh_degree, cfg.init_opacity, cfg.init_knn, cfg.init_random_points, cfg.seed)
+        seed = seed_points(scene, cfg, data_cfg, lambda i: np.round(self.images[i].numpy() * 255).astype(np.uint8),
+                           run=points_run, progress=progress)
+        self.init_report: dict[str, Any] = seed.report
+        """Where the initial Gaussians came from (`sadgs.geometry.init.seed_points`), for the metrics."""
+        g = gaussians_from_points(seed.points, seed.colors.astype(np.float32) / 255.0, cfg.sh_degree, cfg.init_opacity, cfg.init_knn)
         self._set_params({
             "means": g.means, "quats": g.quats, "scales": g.log_scales,
             "opacities": g.logit_opacities, "sh0": g.sh0, "shN": g.shN,
