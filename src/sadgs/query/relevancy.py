@@ -70,11 +70,11 @@ class QueryIndependent:
 
     inverse_norm: torch.Tensor
     canonical_dots: torch.Tensor
-    canonical_folded: torch.Tensor
-    """The canonical phrases' folded vectors these dots were made with (a different set needs new dots)."""
+    canonical: torch.Tensor
+    """The canonical phrases' embeddings these dots were made with (another set needs new dots)."""
 
     def serves(self, folded: "FoldedQuery") -> bool:
-        return torch.equal(self.canonical_folded, folded.folded[:, folded.n_queries :])
+        return self.canonical.shape == folded.canonical.shape and torch.equal(self.canonical, folded.canonical)
 
 
 class FoldedQuery:
@@ -101,6 +101,7 @@ class FoldedQuery:
             self.linear = 2.0 * (w2.T @ b2)  # (H,)
             self.constant = float(b2 @ b2)
         self.head = head
+        self.canonical = c.detach().clone()
         self.n_queries = q.shape[0]
         self.temperature = temperature
 
@@ -126,7 +127,7 @@ class FoldedQuery:
             h = self.head.hidden(features[i : i + CHUNK])
             inverse_norms.append(self._inverse_norm(h))
             canonical.append(torch.addmm(self.offsets[self.n_queries :], h, self.folded[:, self.n_queries :]))
-        return QueryIndependent(torch.cat(inverse_norms), torch.cat(canonical), self.folded[:, self.n_queries :].clone())
+        return QueryIndependent(torch.cat(inverse_norms), torch.cat(canonical), self.canonical)
 
     @torch.no_grad()
     def decode_with(self, features: torch.Tensor, known: "QueryIndependent") -> torch.Tensor:
