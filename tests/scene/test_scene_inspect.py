@@ -72,3 +72,26 @@ def test_inspect_bad_input_is_one_line_exit_2(sadgs, tmp_path):
     assert "001.png: corrupt image" in result.stderr
     missing = sadgs("inspect", str(tmp_path / "absent"))
     assert missing.returncode == 2 and "scene folder not found" in missing.stderr
+
+
+def test_inspect_says_what_geometry_does_without_sparse_points(sadgs, tmp_path, monkeypatch):
+    pinhole_colmap_scene(tmp_path, n=4, size=(32, 24))
+    (tmp_path / "sparse" / "0" / "points3D.txt").write_text("")
+    result = sadgs("inspect", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert field(result.stdout, "points") == ("0 sparse points: geometry will triangulate them from the poses "
+                                              "(pycolmap; `sadgs points DATA --out RUN` runs it alone)")
+    # An older pycolmap without the triangulation API: the frustum samples, and why.
+    import pycolmap
+
+    monkeypatch.delattr(pycolmap, "match_image_pairs")
+    fallback = field(sadgs("inspect", str(tmp_path)).stdout, "points")
+    assert fallback.startswith("0 sparse points: geometry will start from points sampled along the training rays")
+    assert "has no match_image_pairs" in fallback
+
+
+def test_inspect_fox_will_triangulate(sadgs, shared_data):
+    result = sadgs("inspect", str(shared_data / "fox"), "--data.missing-images", "skip", "--data.downscale", "4")
+    assert result.returncode == 0, result.stderr
+    assert field(result.stdout, "points").startswith("0 sparse points: geometry will triangulate them from the poses")
+    assert field(result.stdout, "resolution") == "270x480 ×67 (downscale 4)"

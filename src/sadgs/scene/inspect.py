@@ -10,6 +10,7 @@ from typing import Annotated
 import tyro
 
 from sadgs.config import DataConfig, PresetName
+from sadgs.scene.types import Scene
 
 
 def describe_scene(path: Path, data: DataConfig) -> list[str]:
@@ -39,7 +40,7 @@ def describe_scene(path: Path, data: DataConfig) -> list[str]:
         f"images      {_counts(folders)}",
         f"models      {_counts(models)}" + (f"; {undistorted} undistorted to pinhole on load" if undistorted else ""),
         f"split       train {len(scene.train_cameras)}, test {len(scene.test_cameras)} ({rule})",
-        f"points      {0 if scene.points is None else len(scene.points)} sparse points",
+        f"points      {_points_line(scene)}",
         f"extent      centre ({', '.join(f'{v:.3f}' for v in scene.center)}), radius {scene.extent:.3f}",
     ]
     if any(c.depth_range is not None for c in cams):
@@ -51,6 +52,21 @@ def describe_scene(path: Path, data: DataConfig) -> list[str]:
     lines.append(f"descriptions {'present (descriptions.json)' if (root / 'descriptions.json').is_file() else 'absent'}")
     lines.append(f"label       {_presence(root / 'label', '*.json')}")
     return lines
+
+
+def _points_line(scene: Scene) -> str:
+    """The capture's point count, and for a capture without points what the geometry stage will start from
+    (its default `--geometry.init auto`)."""
+    from sadgs.scene.pycolmap_api import triangulation_unavailable
+
+    if scene.points is not None and len(scene.points) > 0:
+        return f"{len(scene.points)} sparse points"
+    missing = triangulation_unavailable()
+    if missing is None and len(scene.train_cameras) >= 2:
+        return ("0 sparse points: geometry will triangulate them from the poses (pycolmap; "
+                "`sadgs points DATA --out RUN` runs it alone)")
+    why = missing or "fewer than 2 training views to triangulate from"
+    return f"0 sparse points: geometry will start from points sampled along the training rays ({why})"
 
 
 def _relative(path: Path, root: Path) -> str:
