@@ -13,7 +13,7 @@ import pytest
 
 from sadgs.config import DataConfig, DensifyConfig, GeometryConfig, TriangulationConfig, preset
 from sadgs.errors import SadgsError
-from sadgs.geometry.init import initial_budget, seed_points
+from sadgs.geometry.init import check_init, initial_budget, seed_points
 from sadgs.geometry.points import (
     choose_pairs,
     depth_bounds,
@@ -136,6 +136,15 @@ def test_every_initialisation_stays_within_the_share_of_the_cap():
         seed_points(_scene(None), dataclasses.replace(cfg, init="sparse"), DataConfig(), images)
     with pytest.raises(SadgsError, match="init-random-points"):
         seed_points(_scene(None), dataclasses.replace(cfg, init="frustum", init_random_points=0), DataConfig(), images)
+
+
+def test_check_init_resolves_auto_and_refuses_what_cannot_start():
+    assert check_init(_scene(np.zeros((3, 3), np.float32)), GeometryConfig()) == "sparse"
+    assert check_init(_scene(None), GeometryConfig()) == "triangulate"
+    one_view = Scene(root=Path("scene"), format="colmap", cameras=_ring(1), center=np.zeros(3), extent=1.0)
+    with pytest.raises(SadgsError, match="at least 2 training views"):
+        check_init(one_view, GeometryConfig())
+    assert check_init(one_view, GeometryConfig(init="frustum")) == "frustum"
 
 
 def test_without_pycolmaps_triangulation_the_frustum_samples_start_with_a_warning(monkeypatch):

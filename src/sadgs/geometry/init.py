@@ -177,17 +177,31 @@ def _triangulated(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, image
     return PointSet(np.concatenate([found.points, extra.points]), np.concatenate([found.colors, extra.colors]), report)
 
 
+def check_init(scene: Scene, cfg: GeometryConfig) -> str:
+    """The initialisation `cfg.init` resolves to for `scene`, after the checks that need no work (so that
+    `sadgs run` can make them before any stage): `sparse` needs the capture's points, `random` and `frustum`
+    a positive `init_random_points`, `triangulate` two training views."""
+    from sadgs.geometry.points import require_two_views
+
+    method = resolved_init(cfg, scene)
+    if method == "sparse" and (scene.points is None or len(scene.points) == 0):
+        raise input_error(scene.root, "--geometry.init sparse: the capture has no sparse points",
+                          "use --geometry.init auto to triangulate them from the poses")
+    if method in ("random", "frustum"):
+        sampled_count(cfg, scene.root)
+    if method == "triangulate":
+        require_two_views(scene.train_cameras, scene.root)
+    return method
+
+
 def seed_points(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, images: ImageSource, *,
                 run: Optional[Any] = None, progress: bool = True) -> PointSet:
     """The initial points `cfg.init` asks for (see `GeometryConfig.init`), at most `initial_budget(cfg)` of
     them (a random subset beyond it); `images` are the training views' photos, `run` the
     `sadgs.runs.RunFolder` whose RUN/points/ keeps triangulated points. The report says what was done."""
     rng = np.random.default_rng(cfg.seed)
-    method = resolved_init(cfg, scene)
+    method = check_init(scene, cfg)
     if method == "sparse":
-        if scene.points is None or len(scene.points) == 0:
-            raise input_error(scene.root, "--geometry.init sparse: the capture has no sparse points",
-                              "use --geometry.init auto to triangulate them from the poses")
         colors = (np.asarray(scene.point_colors, dtype=np.uint8) if scene.point_colors is not None
                   else np.full((len(scene.points), 3), 128, dtype=np.uint8))
         chosen = PointSet(np.asarray(scene.points, dtype=np.float32), colors, {"method": "sparse"})

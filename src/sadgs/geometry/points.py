@@ -360,6 +360,13 @@ def _point_colors(reconstruction, views: _Views, images: ImageSource) -> tuple[n
     return points.astype(np.float32), colors, errors
 
 
+def require_two_views(cameras: Sequence[Camera], where: Path) -> None:
+    """Triangulation needs two views: a one-line error otherwise."""
+    if len(cameras) < 2:
+        raise input_error(where, f"triangulation needs at least 2 training views, the capture has {len(cameras)}",
+                          "use --geometry.init frustum or random")
+
+
 def triangulate(cameras: Sequence[Camera], images: ImageSource, extent: float, cfg: TriangulationConfig,
                 out_dir: Path, *, progress: bool = True, where: Optional[Path] = None,
                 settings: Optional[dict[str, Any]] = None) -> PointSet:
@@ -372,9 +379,7 @@ def triangulate(cameras: Sequence[Camera], images: ImageSource, extent: float, c
     from sadgs.io import write_json
 
     where = where or out_dir
-    if len(cameras) < 2:
-        raise input_error(where, f"triangulation needs at least 2 training views, the capture has {len(cameras)}",
-                          "use --geometry.init frustum or random")
+    require_two_views(cameras, where)
     started = time.perf_counter()
     cpu_started = time.process_time()
     bounds, bounds_source = depth_bounds(cameras, extent)
