@@ -114,10 +114,15 @@ def preflight(data: Path, run: RunFolder, cfg: PipelineConfig, queries: Sequence
     for text in queries:
         check_query(text)
     scene = load_scene(data, cfg.data)
-    if cfg.geometry.from_ply is not None and not run.is_complete("geometry"):
-        from sadgs.gaussians.ply import load_ply
+    if not run.is_complete("geometry"):
+        if cfg.geometry.from_ply is not None:
+            from sadgs.gaussians.ply import load_ply
 
-        load_ply(cfg.geometry.from_ply)
+            load_ply(cfg.geometry.from_ply)
+        else:
+            from sadgs.geometry.init import check_init
+
+            check_init(scene, cfg.geometry)
     if not run.is_complete("priors"):
         cfg = dataclasses.replace(cfg, priors=preflight_priors(cfg.priors, scene, cfg.text_encoder))
     evaluation = cfg.evaluation
