@@ -344,9 +344,9 @@ class SemanticTrainer:
                 write_text(out_dir / "gsfl_truth.csv", report.csv())
                 outputs += [out_dir / "gsfl_truth.json", out_dir / "gsfl_truth.csv"]
                 metrics["gsfl_truth"] = report.total().as_dict()
+        metrics.update(device=str(self.device), backend=self.runtime.backend)
         write_json(out_dir / "metrics.json", metrics)
         outputs.append(out_dir / "metrics.json")
-        metrics.update(device=str(self.device), backend=self.runtime.backend)
         metrics["outputs"] = outputs
         return metrics
 
