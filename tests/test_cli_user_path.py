@@ -330,12 +330,19 @@ def _interrupt_when(command: list[object], ready, timeout: float = 300) -> subpr
     deadline = time.monotonic() + timeout
     while not ready() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(0.5)  # into the stage's work
+    time.sleep(1.0)  # into the stage's work
     if process.poll() is not None:
         stdout, stderr = process.communicate()
         raise AssertionError(f"the command ended before it could be interrupted: {stderr[-2000:]}")
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=120)
+    for _ in range(5):  # as a user does: Python drops an interrupt that lands in an object's __del__
+        process.send_signal(signal.SIGINT)
+        try:
+            stdout, stderr = process.communicate(timeout=2)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    else:
+        stdout, stderr = process.communicate(timeout=120)
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
@@ -356,7 +363,7 @@ def test_ctrl_c_during_eval_then_rerun_completes(run_copy, tmp_path):
     from sadgs.evaluation.labels import label_object, write_lerf_label
 
     labels = tmp_path / "big_labels"  # large frames, so that the evaluation lasts long enough to interrupt
-    for frame in range(1, 7):
+    for frame in range(1, 21):
         write_lerf_label(labels / f"frame_{frame:05d}.json", f"frame_{frame:05d}.jpg", 756, 1008,
                          [label_object("fern", [[100, 100], [900, 100], [900, 700]], [100, 100, 900, 700])])
     result = _interrupt_when(["eval", run_copy, "--labels", labels],
