@@ -132,7 +132,8 @@ def resolved_init(cfg: GeometryConfig, scene: Scene) -> str:
     return "sparse" if scene.points is not None and len(scene.points) > 0 else "triangulate"
 
 
-def _frustum(scene: Scene, cfg: GeometryConfig, images: ImageSource, count: int, rng: np.random.Generator) -> PointSet:
+def _frustum(scene: Scene, images: ImageSource, count: int, rng: np.random.Generator) -> PointSet:
+    """Frustum samples of the training views, between their bounds (the capture's, else estimated)."""
     from sadgs.geometry.points import depth_bounds, frustum_points
 
     bounds, source = depth_bounds(scene.train_cameras, scene.extent)
@@ -153,7 +154,7 @@ def _triangulated(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, image
         count = sampled_count(cfg, scene.root)
         warnings.warn(f"{missing}: the geometry starts from {count} frustum samples along the training rays "
                       "instead of triangulated points")
-        result = _frustum(scene, cfg, images, count, rng)
+        result = _frustum(scene, images, count, rng)
         result.report["instead_of"] = f"triangulate ({missing})"
         return result
     if run is not None:
@@ -172,7 +173,7 @@ def _triangulated(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, image
     warnings.warn(f"{scene.root}: triangulation found {len(found.points)} points (fewer than "
                   f"--geometry.triangulation.min-points {cfg.triangulation.min_points}): the geometry starts from "
                   f"{start} frustum samples along the training rays")
-    extra = _frustum(scene, cfg, images, count, rng)
+    extra = _frustum(scene, images, count, rng)
     report["frustum_samples"] = count
     return PointSet(np.concatenate([found.points, extra.points]), np.concatenate([found.colors, extra.colors]), report)
 
@@ -210,7 +211,7 @@ def seed_points(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, images:
         colors = np.round(rng.random(points.shape) * 255).astype(np.uint8)
         chosen = PointSet(points, colors, {"method": "random"})
     elif method == "frustum":
-        chosen = _frustum(scene, cfg, images, sampled_count(cfg, scene.root), rng)
+        chosen = _frustum(scene, images, sampled_count(cfg, scene.root), rng)
     else:
         chosen = _triangulated(scene, cfg, data_cfg, images, run, rng, progress)
     budget = initial_budget(cfg)
