@@ -39,7 +39,7 @@ def main() -> None:
     from sadgs.query.relevancy import relevancy
     from sadgs.runs import RunFolder, text_cache_dir
     from sadgs.scene import load_scene
-    from sadgs.semantic.stage import background_target
+    from sadgs.semantic.data import background_target
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path)

@@ -169,8 +169,14 @@ class GSFLConfig:
     """Geo-Semantic Feedback Loop (paper §GSFL, Algorithm 1)."""
 
     enabled: bool = True
+    depth_term: Literal["absolute", "relative"] = "absolute"
+    """Geometric factor of C = (1+cos)/2 · g: `absolute` g = exp(−depth_lambda·|∇D|), the paper's, with |∇D| in
+    scene units per pixel (its meaning changes with the scene's scale); `relative` g = exp(−relative_depth_lambda·|∇D|/D),
+    the depth step per pixel as a fraction of the depth, the same for a scene at any scale."""
     depth_lambda: float = 0.1
-    """λ in C = (1+cos)/2 · exp(-λ|∇D|)."""
+    """λ of the `absolute` term (the paper's 0.1)."""
+    relative_depth_lambda: float = 0.3
+    """λ of the `relative` term."""
     warmup_fraction: float = 0.25
     """GSFL starts after this fraction of the semantic iterations (paper: 5000 of 20000)."""
     ramp_fraction: float = 0.5
@@ -441,6 +447,17 @@ def differences(old: object, new: object, prefix: str = "") -> list[str]:
 
     walk(to_dict(old), to_dict(new), prefix)
     return sorted(changes)
+
+
+def settings_to_resume(sections: list[tuple[str, object, dict]]) -> list:
+    """For `--resume`: each (section name, the command line's section, the checkpoint's `to_dict` of it) gives
+    the checkpoint's section, the settings a run continues with; the command-line settings that differ from
+    them are named in one printed line (they are ignored)."""
+    saved = [from_dict(type(current), stored) for _, current, stored in sections]
+    ignored = [change for (name, current, _), kept in zip(sections, saved) for change in differences(current, kept, name)]
+    if ignored:
+        print(f"resuming with the checkpoint's settings (command line → checkpoint): {', '.join(ignored)}")
+    return saved
 
 
 def _show(value: object) -> str:

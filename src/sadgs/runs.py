@@ -113,6 +113,12 @@ class RunFolder:
         if not self.is_complete(stage):
             raise SadgsError(f"{self.root}: stage '{stage}' is not complete ({hint})")
 
+    def refuse_unfinished(self, stage: str, checkpoint: Path, start_over: str) -> None:
+        """A fresh start must not overwrite an interrupted stage's checkpoint unasked: one-line error naming it."""
+        if checkpoint.exists() and self.stage_status(stage) in ("running", "interrupted"):
+            raise input_error(checkpoint, f"an unfinished {stage} run is here",
+                              f"pass --resume to continue it, or {start_over}")
+
     def mark(self, stage: str, status: str, **fields: Any) -> None:
         if status not in STATUSES:
             raise ValueError(f"unknown stage status {status!r}")

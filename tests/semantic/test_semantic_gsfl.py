@@ -6,13 +6,16 @@ import pytest
 import torch
 
 from sadgs.config import GSFLConfig
+import io
+
 from sadgs.semantic.gsfl import (
     AnchorEMA,
+    GeoSemanticFeedback,
     GSFLSchedule,
     anchor_similarity,
     consistency_score,
+    depth_edge,
     depth_gradient_magnitude,
-    gsfl_step,
     refine_labels,
 )
 
@@ -137,16 +140,90 @@ def test_schedule_scales_with_the_iterations_and_handles_no_ramp():
     assert flat.active(0) and flat.tau_conf(0) == pytest.approx(0.65)
 
 
-def test_gsfl_step_keeps_tracker_labels_in_warmup():
+def flat_view(feats):
+    """A 1×P view whose depth is flat (geometric factor 1), every pixel foreground."""
+    return torch.ones(1, feats.shape[0]), torch.arange(feats.shape[0])
+
+
+def test_feedback_keeps_tracker_labels_in_warmup():
     feats, anchors, labels = gate_pixels()
-    cfg = GSFLConfig(tau_conf_start=0.6, tau_conf_end=0.6)
-    schedule = GSFLSchedule(warmup=10, ramp=0, tau_start=0.6, tau_end=0.6)
-    warm = gsfl_step(feats, labels, torch.zeros(6), anchors, cfg, schedule, step=9)
+    cfg = GSFLConfig(tau_conf_start=0.6, tau_conf_end=0.6, warmup_fraction=0.5, anchor_ema=False)
+    loop = GeoSemanticFeedback(cfg, iterations=20, anchors=anchors)
+    depth, foreground = flat_view(feats)
+    warm = loop(9, 0, feats, labels, depth, foreground)
     assert not warm.active and warm.labels.tolist() == [0] * 6 and warm.update_rate == 0.0
     assert 0 < warm.mean_consistency < 1
-    live = gsfl_step(feats, labels, torch.zeros(6), anchors, cfg, schedule, step=10)
+    torch.testing.assert_close(warm.targets, anchors[labels])
+    live = loop(10, 0, feats, labels, depth, foreground)
     assert live.active and live.labels.tolist() == [0, 1, 0, 0, 0, 0]
+    torch.testing.assert_close(live.targets, anchors[live.labels])
     assert labels.tolist() == [0] * 6  # each call starts from the tracker's mask
+    assert [r[:3] for r in loop.rows] == [(9, 0, 0), (10, 0, 1)]
+
+
+def test_relative_depth_term_is_scale_free_and_absolute_is_not():
+    depth = torch.tensor([[1.0, 1.0, 2.0, 2.0]] * 2)
+    torch.testing.assert_close(depth_edge(depth * 10, "relative"), depth_edge(depth, "relative"))
+    torch.testing.assert_close(depth_edge(depth * 10, "absolute"), 10 * depth_edge(depth, "absolute"))
+    # |∇D| = 0.5 at the two pixels beside the step, where D = 1 and 2
+    assert depth_edge(depth, "relative")[0].tolist() == [0.0, 0.5, 0.25, 0.0]
+    assert depth_edge(torch.tensor([[0.0, 1.0]]), "relative")[0].tolist() == [0.0, 1.0]  # D = 0: no Gaussian seen
+    loop = GeoSemanticFeedback(GSFLConfig(depth_term="relative", relative_depth_lambda=2.0), 10, torch.eye(3))
+    torch.testing.assert_close(loop.geometric_factor(depth)[0], torch.exp(-2.0 * torch.tensor([0.0, 0.5, 0.25, 0.0])))
+
+
+def run_loop(loop, steps):
+    """Feed `loop` one random view per step (drawn from the step number); returns the labels it gave back."""
+    given = []
+    for step in steps:
+        generator = torch.Generator().manual_seed(step)
+        feats = torch.randn(12, 3, generator=generator)
+        labels = torch.randint(0, 3, (12,), generator=generator)
+        depth = torch.rand(3, 4, generator=generator)
+        given.append(loop(step, step % 5, feats, labels, depth, torch.arange(12)).labels.tolist())
+    return given
+
+
+def test_anchors_move_after_every_delta_anc_th_active_iteration():
+    cfg = GSFLConfig(warmup_fraction=0.25, ramp_fraction=0.5, anchor_every=3, anchor_momentum=0.5)
+    loop = GeoSemanticFeedback(cfg, iterations=16, anchors=torch.eye(3))
+    assert loop.schedule.warmup == 4
+    moved = []
+    for step in range(16):
+        before = loop.anchors.clone()
+        run_loop(loop, [step])
+        if not torch.equal(before, loop.anchors):
+            moved.append(step)
+    assert moved == [6, 9, 12, 15]
+    assert [s for s in range(16) if loop.anchor_update_due(s)] == [6, 9, 12, 15]
+    off = GeoSemanticFeedback(GSFLConfig(anchor_ema=False, anchor_every=3), 16, torch.eye(3))
+    run_loop(off, range(16))
+    assert torch.equal(off.anchors, torch.eye(3))
+
+
+def test_resume_mid_ramp_from_the_state_dict_equals_no_interruption():
+    cfg = GSFLConfig(warmup_fraction=0.25, ramp_fraction=0.5, anchor_every=3, anchor_momentum=0.5)
+    straight = GeoSemanticFeedback(cfg, 40, torch.eye(3))
+    given = run_loop(straight, range(40))
+    first = GeoSemanticFeedback(cfg, 40, torch.eye(3))
+    head = run_loop(first, range(17))  # stop inside the τ_conf ramp (steps 10..30), between EMA updates
+    assert first.schedule.tau_start < first.schedule.tau_conf(16) < first.schedule.tau_end
+    assert int(first.ema.counts.sum()) > 0
+    buffer = io.BytesIO()
+    torch.save(first.state_dict(), buffer)
+    buffer.seek(0)
+    resumed = GeoSemanticFeedback(cfg, 40, torch.eye(3))
+    resumed.load_state_dict(torch.load(buffer, weights_only=False))
+    tail = run_loop(resumed, range(17, 40))
+    assert head + tail == given
+    torch.testing.assert_close(resumed.anchors, straight.anchors, rtol=0, atol=0)
+    assert resumed.rows == straight.rows
+
+
+def test_state_of_another_anchor_table_is_refused():
+    loop = GeoSemanticFeedback(GSFLConfig(), 10, torch.eye(3))
+    with pytest.raises(ValueError, match="anchors"):
+        loop.load_state_dict(GeoSemanticFeedback(GSFLConfig(), 10, torch.eye(4)).state_dict())
 
 
 # ---- anchor EMA ---------------------------------------------------------------------------------------

@@ -85,7 +85,8 @@ def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
     with pytest.raises(SadgsError, match="pass --resume"):
         run_semantic(tiny_run, tiny_config(40), TORCH, progress=False)
     run_semantic(tiny_run, tiny_config(40), TORCH, resume=True, progress=False)
-    assert (tiny_run / "semantic" / "loss.csv").read_text() == (reference_run / "semantic" / "loss.csv").read_text()
+    for name in ("loss.csv", "gsfl.csv", "gsfl_truth.csv"):  # step 17 of 40 is inside the τ_conf ramp (10..30)
+        assert (tiny_run / "semantic" / name).read_text() == (reference_run / "semantic" / name).read_text(), name
     from sadgs.gaussians.ply import load_ply
 
     a = load_ply(tiny_run / "semantic" / "point_cloud.ply").features

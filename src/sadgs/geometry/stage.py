@@ -6,8 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Optional
 
-from sadgs.config import DataConfig, GeometryConfig, PipelineConfig, differences, from_dict
-from sadgs.errors import input_error
+from sadgs.config import PipelineConfig, settings_to_resume
 from sadgs.io import write_json
 from sadgs.runs import RunFolder
 from sadgs.runtime import Runtime
@@ -44,15 +43,9 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
     state = None
     if resume:
         state = load_checkpoint(checkpoint_path)
-        saved_cfg = from_dict(GeometryConfig, state["geometry_config"])
-        saved_data = from_dict(DataConfig, state["data_config"])
-        ignored = differences(cfg, saved_cfg, "geometry") + differences(data_cfg, saved_data, "data")
-        if ignored:
-            print(f"resuming with the checkpoint's settings (command line → checkpoint): {', '.join(ignored)}")
-        cfg, data_cfg = saved_cfg, saved_data
-    elif checkpoint_path.exists() and run.stage_status(STAGE) in ("running", "interrupted"):
-        raise input_error(checkpoint_path, "an unfinished geometry run is here",
-                          "pass --resume to continue it, or delete the folder to start over")
+        cfg, data_cfg = settings_to_resume([("geometry", cfg, state["geometry_config"]), ("data", data_cfg, state["data_config"])])
+    else:
+        run.refuse_unfinished(STAGE, checkpoint_path, "delete the folder to start over")
 
     scene = load_scene(Path(data), data_cfg)
     run.set_data(data)

@@ -9,14 +9,20 @@ Depth gradient (the geometric term's |∇D|): `torch.gradient` on the rendered e
 pixel spacing, i.e. central differences (D[i+1] − D[i−1]) / 2 inside the image and one-sided first
 differences (D[1] − D[0], D[-1] − D[-2]) on the border rows/columns; |∇D| = sqrt(dx² + dy²) in scene
 units per pixel (an image one pixel wide or high has a zero derivative along that axis). The depth is
-the rasterizer's Σw·z/Σw, so it is in the scene's own units: λ = 0.1 is the paper's value for its
-COLMAP-scale scenes, where a depth edge between objects is a step of order 0.1–1 unit per pixel.
+the rasterizer's Σw·z/Σw, so it is in the scene's own units.
+
+Geometric term (`GSFLConfig.depth_term`): `absolute` is the paper's exp(−λ|∇D|) with λ = 0.1, set for
+COLMAP-scale scenes, so the same λ means something else in a scene of another scale; `relative` is
+exp(−λ_rel |∇D|/D), the depth step per pixel as a fraction of the depth there, which does not change
+when the scene is scaled (a pixel where D ≤ 0, i.e. no Gaussian seen, gets |∇D|/D = 0).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -67,17 +73,27 @@ def depth_gradient_magnitude(depth: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(dx * dx + dy * dy)
 
 
+def depth_edge(depth: torch.Tensor, term: str) -> torch.Tensor:
+    """The H×W quantity the geometric factor exp(−λ·edge) is taken of: |∇D| (`absolute`) or |∇D|/D (`relative`)."""
+    gradient = depth_gradient_magnitude(depth)
+    if term == "absolute":
+        return gradient
+    if term == "relative":
+        return torch.where(depth > 0, gradient / depth.clamp_min(1e-12), torch.zeros_like(gradient))
+    raise ValueError(f"unknown depth term {term!r} (absolute or relative)")
+
+
 def anchor_similarity(projected: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
     """(P, K) cosine similarity between each pixel's φ(F) and every anchor."""
     return F.normalize(projected, dim=-1, eps=1e-8) @ F.normalize(anchors, dim=-1, eps=1e-8).T
 
 
 def consistency_score(
-    similarity: torch.Tensor, labels: torch.Tensor, depth_gradient: torch.Tensor, depth_lambda: float
+    similarity: torch.Tensor, labels: torch.Tensor, depth_edge: torch.Tensor, depth_lambda: float
 ) -> torch.Tensor:
-    """C = (1 + cos(φ(F), a_M2D)) / 2 · exp(−λ |∇D|), per foreground pixel (P,)."""
+    """C = (1 + cos(φ(F), a_M2D)) / 2 · exp(−λ · edge), per foreground pixel (P,); edge = |∇D| or |∇D|/D."""
     own = similarity.gather(1, labels.long().unsqueeze(1)).squeeze(1)
-    return 0.5 * (1.0 + own) * torch.exp(-depth_lambda * depth_gradient)
+    return 0.5 * (1.0 + own) * torch.exp(-depth_lambda * depth_edge)
 
 
 # ---- three gates ------------------------------------------------------------------------------------
@@ -186,51 +202,114 @@ class AnchorEMA:
         self.counts = state["counts"].clone().to(torch.int64)
 
 
-# ---- one GSFL call ----------------------------------------------------------------------------------
+# ---- the loop as one object -------------------------------------------------------------------------
 @dataclass
-class GSFLResult:
-    """What one training view's GSFL call returns: the mask the loss uses and the diagnostics."""
+class ViewFeedback:
+    """What GSFL returns for one training view: the mask the loss uses, its targets and the diagnostics."""
 
     labels: torch.Tensor
-    """(P,) M' (equal to the tracker's labels during warm-up)."""
+    """(P,) M' (the tracker's labels during warm-up)."""
+    targets: torch.Tensor
+    """(P, D) the anchors of M' as they were when the view was scored (before any EMA update it triggered)."""
     mean_consistency: float
     update_rate: float
     tau_conf: float
     active: bool
     refinement: Refinement | None
+    factor: torch.Tensor = field(repr=False, default_factory=lambda: torch.empty(0))
+    """(P,) the geometric factor exp(−λ·edge) at the view's foreground pixels."""
 
 
-@torch.no_grad()
-def gsfl_step(
-    projected: torch.Tensor,
-    labels: torch.Tensor,
-    depth_gradient: torch.Tensor,
-    anchors: torch.Tensor,
-    cfg: GSFLConfig,
-    schedule: GSFLSchedule,
-    step: int,
-) -> GSFLResult:
-    """Score the view's foreground pixels and, once active, refine their labels with the enabled gates.
+DIAGNOSTIC_COLUMNS = ("step", "view", "active", "tau_conf", "mean_consistency", "update_rate", "fixed", "broken")
+"""One row per training iteration in `GeoSemanticFeedback.rows` (fixed/broken: ground-truth counts, "" without)."""
 
-    The consistency score is computed in warm-up too, so the convergence figure shows its trend before
-    activation; each call starts again from the tracker's labels (no relabelling is carried over).
+
+class GeoSemanticFeedback:
+    """The Geo-Semantic Feedback Loop beside the semantic trainer, which calls it once per training view.
+
+    It owns the schedule (warm-up, τ_conf ramp), the geometric term, the three gates, the anchors and their
+    tracked-mask EMA with its Δ_anc timing, the per-iteration diagnostics and their ground-truth counts (when
+    the scene has ground truth), and its checkpoint state. The EMA accumulates the tracker's pixels of every
+    active iteration and updates the anchors after every `anchor_every`-th active iteration (the first after
+    iteration warmup + Δ_anc − 1), once the view's targets have been taken.
     """
-    tau = schedule.tau_conf(step)
-    if labels.numel() == 0:
-        return GSFLResult(labels, float("nan"), 0.0, tau, schedule.active(step), None)
-    similarity = anchor_similarity(projected.detach(), anchors)
-    score = consistency_score(similarity, labels, depth_gradient, cfg.depth_lambda)
-    if not schedule.active(step):
-        return GSFLResult(labels, float(score.mean()), 0.0, tau, False, None)
-    refinement = refine_labels(
-        similarity,
-        labels,
-        score,
-        tau_conf=tau,
-        tau_acc=cfg.tau_acc,
-        margin=cfg.margin,
-        gate1=cfg.gate1,
-        gate2=cfg.gate2,
-        gate3=cfg.gate3,
-    )
-    return GSFLResult(refinement.labels, float(score.mean()), refinement.update_rate, tau, True, refinement)
+
+    def __init__(
+        self, cfg: GSFLConfig, iterations: int, anchors: torch.Tensor, instance_of_label: np.ndarray | None = None
+    ) -> None:
+        self.cfg = cfg
+        self.schedule = GSFLSchedule.from_config(cfg, iterations)
+        self.anchors = anchors.detach().clone()
+        self.ema = AnchorEMA(anchors.shape[0], anchors.shape[1])
+        self.instance_of_label = instance_of_label
+        self.rows: list[tuple] = []
+
+    @property
+    def depth_lambda(self) -> float:
+        """λ of the configured geometric term."""
+        return self.cfg.depth_lambda if self.cfg.depth_term == "absolute" else self.cfg.relative_depth_lambda
+
+    def geometric_factor(self, depth: torch.Tensor) -> torch.Tensor:
+        """H×W exp(−λ·edge) of a rendered depth map."""
+        return torch.exp(-self.depth_lambda * depth_edge(depth, self.cfg.depth_term))
+
+    @torch.no_grad()
+    def refine(self, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor, foreground: torch.Tensor,
+               step: int) -> ViewFeedback:
+        """Score one view's foreground pixels Ω (flat indices `foreground` into the H×W `depth`) and, once active,
+        refine the tracker's `labels` with the enabled gates. Changes no state.
+
+        The score is computed in warm-up too, so the convergence figure shows its trend before activation;
+        each call starts again from the tracker's labels (no relabelling is carried over)."""
+        tau = self.schedule.tau_conf(step)
+        active = self.schedule.active(step)
+        if labels.numel() == 0:
+            empty = self.anchors[labels.long()]
+            return ViewFeedback(labels, empty, float("nan"), 0.0, tau, active, None)
+        edge = depth_edge(depth, self.cfg.depth_term).reshape(-1)[foreground]
+        similarity = anchor_similarity(projected.detach(), self.anchors)
+        score = consistency_score(similarity, labels, edge, self.depth_lambda)
+        factor = torch.exp(-self.depth_lambda * edge)
+        if not active:
+            return ViewFeedback(labels, self.anchors[labels.long()], float(score.mean()), 0.0, tau, False, None, factor)
+        cfg = self.cfg
+        refinement = refine_labels(similarity, labels, score, tau_conf=tau, tau_acc=cfg.tau_acc, margin=cfg.margin,
+                                   gate1=cfg.gate1, gate2=cfg.gate2, gate3=cfg.gate3)
+        return ViewFeedback(refinement.labels, self.anchors[refinement.labels], float(score.mean()),
+                            refinement.update_rate, tau, True, refinement, factor)
+
+    @torch.no_grad()
+    def __call__(self, step: int, view: int, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor,
+                 foreground: torch.Tensor, true_ids: np.ndarray | None = None) -> ViewFeedback:
+        """One training iteration's GSFL: refine, log the diagnostics row, feed the EMA, update the anchors when due."""
+        result = self.refine(projected, labels, depth, foreground, step)
+        fixed: int | str = ""
+        broken: int | str = ""
+        if self.instance_of_label is not None and true_ids is not None and result.refinement is not None:
+            from sadgs.semantic.truth import count_truth
+
+            counts = count_truth(labels.cpu().numpy(), result.labels.cpu().numpy(), true_ids, self.instance_of_label)
+            fixed, broken = counts.fixed, counts.broken
+        self.rows.append((step, view, int(result.active), result.tau_conf, result.mean_consistency, result.update_rate,
+                          fixed, broken))
+        if result.active and self.cfg.anchor_ema:
+            self.ema.accumulate(projected.detach(), labels)  # the tracked mask, not M'
+            if self.anchor_update_due(step):
+                self.anchors = self.ema.apply(self.anchors, self.cfg.anchor_momentum)
+        return result
+
+    def anchor_update_due(self, step: int) -> bool:
+        """Whether the anchors are updated at the end of iteration `step`: after every Δ_anc-th active iteration."""
+        done = step + 1 - self.schedule.warmup
+        return self.cfg.anchor_ema and done > 0 and done % self.cfg.anchor_every == 0
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes while training: the anchors, the EMA's sums and the diagnostics rows."""
+        return {"anchors": self.anchors.detach().cpu().clone(), "ema": self.ema.state_dict(), "rows": list(self.rows)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if tuple(state["anchors"].shape) != tuple(self.anchors.shape):
+            raise ValueError(f"GSFL state has {tuple(state['anchors'].shape)} anchors, this run {tuple(self.anchors.shape)}")
+        self.anchors = state["anchors"].to(dtype=self.anchors.dtype, device=self.anchors.device).clone()
+        self.ema.load_state_dict(state["ema"])
+        self.rows = [tuple(r) for r in state["rows"]]

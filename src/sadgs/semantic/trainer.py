@@ -1,0 +1,197 @@
+"""The semantic training loop (paper §SAD, §GSFL, Eq. L_total = L_sad(M')) and its checkpoint.
+
+Geometry is frozen. Each iteration renders one training view's feature map F and expected depth D, applies φ
+at the foreground pixels Ω only (the only pixels the loss and GSFL read), lets GSFL (`GeoSemanticFeedback`,
+called once per view) turn the tracker's mask M_2D into M' and give its anchors as targets, and steps Adam on
+{f_i} and φ. Anchors change only through GSFL's tracked-mask EMA (no gradient); without GSFL they stay the
+consensus anchors. The per-view baseline uses its own targets and no GSFL.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from sadgs.config import PipelineConfig, SemanticConfig, to_dict
+from sadgs.errors import input_error
+from sadgs.io import atomic_path
+from sadgs.runs import RunFolder
+from sadgs.runtime import Runtime
+from sadgs.semantic.data import SemanticData
+from sadgs.semantic.gsfl import GeoSemanticFeedback
+from sadgs.semantic.head import ProjectionHead
+from sadgs.semantic.loss import sad_loss
+
+CHECKPOINT_VERSION = 2
+
+
+class TrainingState:
+    """Everything that changes while training, and its checkpoint (features, φ, Adam, GSFL's state, step, view
+    order and RNG, the loss rows), so that `--resume` continues exactly."""
+
+    def __init__(self, data: SemanticData, scfg: SemanticConfig, gsfl_on: bool) -> None:
+        self.data = data
+        self.scfg = scfg
+        n = len(data.gaussians)
+        generator = torch.Generator().manual_seed(scfg.seed)
+        torch.manual_seed(scfg.seed)
+        self.features = torch.nn.Parameter(
+            (torch.randn(n, scfg.feature_dim, generator=generator) * scfg.init_feature_std).to(data.device)
+        )
+        self.head = ProjectionHead(scfg.feature_dim, scfg.hidden_dim, data.anchor_dim).to(data.device)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": [self.features], "lr": scfg.lr_features, "name": "features"},
+                {"params": list(self.head.parameters()), "lr": scfg.lr_head, "name": "head"},
+            ]
+        )
+        self.feedback = (
+            GeoSemanticFeedback(scfg.gsfl, scfg.iterations, data.initial_anchors, data.instance_of_label) if gsfl_on else None
+        )
+        self.rng = np.random.default_rng(scfg.seed)
+        self.order: list[int] = []
+        self.step = 0
+        self.loss_rows: list[tuple] = []
+        self.train_seconds = 0.0
+
+    @property
+    def anchors(self) -> torch.Tensor:
+        """The anchors as they are now: GSFL's (EMA-updated) ones, else the consensus anchors."""
+        return self.feedback.anchors if self.feedback is not None else self.data.initial_anchors
+
+    def next_view(self) -> int:
+        """One view per iteration, each epoch a fresh random permutation of the training views."""
+        if not self.order:
+            self.order = [int(i) for i in self.rng.permutation(len(self.data.views))]
+        return self.order.pop()
+
+    def save(self, path: Path) -> None:
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "semantic": to_dict(self.scfg),
+            "track_ids": self.data.track_ids,
+            "n_gaussians": len(self.data.gaussians),
+            "step": self.step,
+            "features": self.features.detach().cpu(),
+            "head": {k: v.cpu() for k, v in self.head.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "gsfl": self.feedback.state_dict() if self.feedback is not None else None,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "order": list(self.order),
+            "loss_rows": self.loss_rows,
+            "train_seconds": self.train_seconds,
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+
+    def restore(self, saved: dict[str, Any], path: Path) -> None:
+        data = self.data
+        if saved["n_gaussians"] != len(data.gaussians) or saved["track_ids"] != data.track_ids:
+            raise input_error(path, "checkpoint was made from other geometry or priors", "rerun without --resume")
+        with torch.no_grad():
+            self.features.copy_(saved["features"].to(data.device))
+        self.head.load_state_dict(saved["head"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        if self.feedback is not None:
+            self.feedback.load_state_dict(saved["gsfl"])
+        self.rng.bit_generator.state = saved["rng"]
+        torch.set_rng_state(saved["torch_rng"])
+        self.order = list(saved["order"])
+        self.step = int(saved["step"])
+        self.loss_rows = [tuple(r) for r in saved["loss_rows"]]
+        self.train_seconds = float(saved["train_seconds"])
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise input_error(path, "no checkpoint to resume from", "run without --resume to start afresh")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise input_error(path, f"corrupt checkpoint ({type(exc).__name__})", "delete it and rerun without --resume") from None
+    if not isinstance(data, dict) or data.get("version") != CHECKPOINT_VERSION:
+        raise input_error(path, "not a semantic checkpoint of this version", "delete it and rerun without --resume")
+    return data
+
+
+class SemanticTrainer:
+    """Trains (or resumes) a run's semantic field on its `SemanticData`."""
+
+    def __init__(self, run: RunFolder, cfg: PipelineConfig, runtime: Runtime) -> None:
+        self.run = run
+        self.scfg = cfg.semantic
+        self.data = SemanticData(run, cfg, runtime)
+        self.gsfl_on = self.scfg.gsfl.enabled and self.scfg.targets == "anchor"
+
+    def train(
+        self, checkpoint: dict[str, Any] | None = None, on_step: Callable[[int], None] | None = None, progress: bool = True
+    ) -> dict[str, Any]:
+        """Train from scratch, or from a checkpoint's contents; `on_step(step)` runs after each iteration
+        (a KeyboardInterrupt raised there behaves like Ctrl-C: checkpoint, then propagate). Returns the
+        metrics of `outputs.write_outputs`."""
+        from tqdm import tqdm
+
+        from sadgs.semantic.outputs import write_outputs
+
+        scfg = self.scfg
+        out_dir = self.run.stage_dir("semantic")
+        checkpoint_path = out_dir / "checkpoint.pt"
+        state = TrainingState(self.data, scfg, self.gsfl_on)
+        if checkpoint is not None:
+            state.restore(checkpoint, checkpoint_path)
+        bar = tqdm(
+            total=scfg.iterations, initial=state.step, desc="semantic", dynamic_ncols=True, mininterval=0.5, disable=not progress
+        )
+        started = time.perf_counter()
+        try:
+            while state.step < scfg.iterations:
+                self._iteration(state)
+                state.step += 1
+                if on_step is not None:
+                    on_step(state.step)
+                postfix = {"loss": f"{state.loss_rows[-1][2]:.4f}"}
+                if state.feedback is not None and state.feedback.rows:
+                    row = state.feedback.rows[-1]
+                    postfix.update(C=f"{row[4]:.3f}", upd=f"{row[5]:.4f}")
+                bar.set_postfix(postfix, refresh=False)
+                bar.update(1)
+                if scfg.checkpoint_every and state.step % scfg.checkpoint_every == 0 and state.step < scfg.iterations:
+                    state.train_seconds += time.perf_counter() - started
+                    started = time.perf_counter()
+                    state.save(checkpoint_path)
+        except KeyboardInterrupt:
+            state.train_seconds += time.perf_counter() - started
+            bar.close()
+            state.save(checkpoint_path)
+            raise
+        bar.close()
+        state.train_seconds += time.perf_counter() - started
+        state.save(checkpoint_path)
+        return write_outputs(self.data, state, out_dir)
+
+    def _iteration(self, state: TrainingState) -> None:
+        data = self.data
+        view_index = state.next_view()
+        view = data.views[view_index]
+        rendered, depth = data.render(view, state.features)
+        projected = state.head(rendered[view.foreground])
+        if state.feedback is not None:
+            targets = state.feedback(state.step, view_index, projected, view.labels, depth, view.foreground, view.true_ids).targets
+        elif data.per_view_targets is not None:
+            targets = data.per_view_targets[view_index][view.labels]
+        else:
+            targets = data.initial_anchors[view.labels]
+        loss = sad_loss(projected, targets)
+        if data.background_target is not None and view.background.numel():
+            pick = torch.randint(view.background.numel(), (self.scfg.background_samples,), device=data.device)
+            projected_bg = state.head(rendered[view.background[pick]])
+            loss = loss + self.scfg.background_weight * sad_loss(projected_bg, data.background_target.expand_as(projected_bg))
+        state.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        state.optimizer.step()
+        state.loss_rows.append((state.step, view_index, float(loss.detach())))
