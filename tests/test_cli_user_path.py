@@ -286,8 +286,10 @@ def test_run_folder_of_another_sadgs_version(run_copy, inputs):
 
 
 @pytest.mark.shared
-def test_run_folder_of_another_scene(run_copy, shared_data):
-    one_line_error(sadgs("geometry", shared_data / "bird", "--out", run_copy), "fern")
+@pytest.mark.parametrize("command", ["geometry", "points"])
+def test_run_folder_of_another_scene(run_copy, shared_data, command):
+    one_line_error(sadgs(command, shared_data / "bird", "--out", run_copy), "this run was made from", "fern")
+    assert not (run_copy / "points").exists()
 
 
 @pytest.mark.shared

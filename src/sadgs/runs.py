@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from sadgs import __version__
-from sadgs.config import PipelineConfig, from_dict, to_dict
+from sadgs.config import PipelineConfig, from_dict, preset, to_dict, with_sections
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import read_json, write_json
 
@@ -159,6 +159,12 @@ class RunFolder:
 
     def has_config(self) -> bool:
         return self.config_path.is_file()
+
+    def stage_config(self, data: Path, command: object, preset_name: str) -> PipelineConfig:
+        """What a single-stage command runs with: the run's recorded config (the named preset for a new run)
+        with the command's sections put in; a run of another capture is a one-line error."""
+        self.check_scene(data)
+        return with_sections(self.load_config() if self.has_config() else preset(preset_name), command)
 
     def load_config(self) -> PipelineConfig:
         """The run's recorded config; a folder of another run format is a one-line error."""

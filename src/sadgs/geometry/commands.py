@@ -29,15 +29,12 @@ class GeometryCommand:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
 
     def run(self) -> int:
-        from sadgs.config import preset, with_sections
         from sadgs.geometry.stage import run_geometry
         from sadgs.runs import RunFolder
         from sadgs.runtime import start_runtime
 
         run = RunFolder(self.out)
-        run.check_scene(self.scene)
-        base = run.load_config() if run.has_config() else preset(self.preset)
-        cfg = with_sections(base, self)
+        cfg = run.stage_config(self.scene, self, self.preset)
         runtime = start_runtime(cfg.runtime)
         print(f"sadgs geometry: {runtime.describe()}")
         metrics = run_geometry(self.scene, self.out, cfg, runtime, resume=self.resume)

@@ -542,14 +542,11 @@ class PointsCommand:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
 
     def run(self) -> int:
-        from sadgs.config import preset, with_sections
         from sadgs.runs import RunFolder
         from sadgs.scene import load_scene
 
         run = RunFolder(self.out)
-        run.check_scene(self.scene)
-        base = run.load_config() if run.has_config() else preset(self.preset)
-        cfg = with_sections(base, self)
+        cfg = run.stage_config(self.scene, self, self.preset)
         missing = triangulation_unavailable()
         if missing is not None:
             raise input_error(self.scene, missing, "install pycolmap>=4.2, or train with --geometry.init frustum")
