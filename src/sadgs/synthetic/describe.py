@@ -46,6 +46,8 @@ def describe_tracks(
         carried = np.zeros(len(gt_ids), dtype=np.int64)  # 1-based object carried in each frame, 0 = none
         carried[frames] = objects + 1
         present = np.array([(m == track.track_id).any() for m in tracker.masks])
+        if frames.size == 0:  # a part track of a split object carries its object wherever it is present
+            carried[present] = track.object_id
         areas = np.where(present & (carried > 0), visible_area[np.arange(len(gt_ids)), np.maximum(carried - 1, 0)], 0)
         for f in representative_views(areas, cfg.views_per_track):
             described = int(carried[f])

@@ -69,10 +69,16 @@ def _write_preview(path: Path, images: list[np.ndarray], gt_ids: list[np.ndarray
 
 def _noise_summary(spec: SceneSpec, tracker: TrackerOutput, view_names: list[str], entries: list[dict]) -> dict:
     frames = [{"view": view_names[r["frame"]], **r} for r in tracker.frames]
-    keys = ["leaked_px", "switched_instances", "dropped_instances", "spurious_blobs", "spurious_px", "foreground_px", "wrong_foreground_px"]
+    keys = ["leaked_px", "switched_instances", "dropped_instances", "spurious_blobs", "spurious_px", "split_px", "merged_px",
+            "inconsistent_px", "bled_px", "bled_onto_background_px", "foreground_px", "wrong_foreground_px"]
     totals = {k: int(sum(r[k] for r in frames)) for k in keys}
     totals["frames"] = len(frames)
     totals["leak_frames"] = len(tracker.events["leak_frames"])
+    totals["bleed_frames"] = len(tracker.events["bleed_frames"])
+    totals["split_frames"] = len(tracker.events["splits"])
+    totals["merge_frames"] = len(tracker.events["merge_frames"])
+    totals["merge_eligible_frames"] = tracker.events["merge_eligible_frames"]
+    totals["inconsistent_frames"] = len(tracker.events["inconsistencies"])
     totals["instances"] = tracker.events["instances"]
     totals["wrong_foreground_fraction"] = totals["wrong_foreground_px"] / max(1, totals["foreground_px"])
     kinds = [e["kind"] for e in entries]
@@ -99,6 +105,10 @@ def _noise_markdown(report: dict, seed: int) -> str:
         f"| frames with boundary leakage | {t['leak_frames']} of {t['frames']} |",
         f"| leaked pixels | {t['leaked_px']} |",
         f"| switched instances (frames × tracks) | {t['switched_instances']} |",
+        f"| frames with bleeding across depth edges / bled pixels (onto background) | {t['bleed_frames']} of {t['frames']} / {t['bled_px']} ({t['bled_onto_background_px']}) |",
+        f"| frames with a part of an object under another object's id / pixels | {t['inconsistent_frames']} of {t['frames']} / {t['inconsistent_px']} |",
+        f"| frames with two touching objects merged / pixels | {t['merge_frames']} of {t['merge_eligible_frames']} with touching objects / {t['merged_px']} |",
+        f"| frames with an object split in two ids / pixels | {t['split_frames']} of {t['frames']} / {t['split_px']} |",
         f"| dropped instances | {t['dropped_instances']} of {t['instances']} |",
         f"| spurious fragments / pixels | {t['spurious_blobs']} / {t['spurious_px']} |",
         f"| foreground pixels with a wrong tracker id | {t['wrong_foreground_px']} of {t['foreground_px']} ({100 * t['wrong_foreground_fraction']:.2f}%) |",
@@ -154,7 +164,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
     for sub in ("images", "ground_truth/ids", "ground_truth/depth", "object_mask", f"label/{spec.scene}"):
         (tmp / sub).mkdir(parents=True, exist_ok=True)
 
-    images, gt_ids, surface_points, surface_colors = [], [], [], []
+    images, gt_ids, gt_depth, surface_points, surface_colors = [], [], [], [], []
     bar = tqdm(cameras, desc="synth: ray casting", unit="view", disable=not progress)
     for camera, stem in zip(bar, stems):
         view = render_view(spec, primitives, camera)
@@ -164,6 +174,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
         np.save(tmp / "ground_truth/depth" / f"{stem}.npy", view.depth)
         images.append(rgb8)
         gt_ids.append(view.ids)
+        gt_depth.append(view.depth)
         surface_points.append(view.points)
         surface_colors.append(view.center_rgb)
         bar.set_postfix(objects=int(len(np.unique(view.ids)) - 1))
@@ -189,7 +200,7 @@ def _generate_into(spec: SceneSpec, seed: int, tmp: Path, out: Path, spec_path: 
         label_rgb = Image.fromarray(rgb8).resize((camera.width * scale, camera.height * scale), Image.NEAREST)
         label_rgb.save(tmp / "label" / spec.scene / f"{label_name}.jpg", quality=95)
 
-    tracker = simulate_tracker(spec, gt_ids, seed)
+    tracker = simulate_tracker(spec, gt_ids, seed, gt_depth)
     for stem, mask in zip(stems, tracker.masks):
         write_track_mask(tmp / "object_mask" / f"{stem}.png", mask, bits=8)
     descriptions, entries = describe_tracks(spec, tracker, gt_ids, view_names, seed)

@@ -191,8 +191,60 @@ class SpuriousSpec:
 
 
 @dataclass
+class SplitSpec:
+    """Over-segmentation: one object cut in two ids, as SAM gives a part its own mask."""
+
+    enabled: bool = False
+    frame_fraction: float = 0.3
+    """Fraction of the frames (exactly round(fraction · views), chosen at random) where one visible object,
+    chosen at random, is cut by a straight line across a random direction; the far side gets the object's
+    part track (one extra track per object that is ever split, described like the object)."""
+    part_fraction: tuple[float, float] = (0.3, 0.5)
+    """The cut-off side holds this share of the object's pixels (uniform in the range)."""
+
+
+@dataclass
+class MergeSpec:
+    """Under-segmentation: two touching objects under one id."""
+
+    enabled: bool = False
+    frame_fraction: float = 0.3
+    """Fraction of the frames in which two objects touch (exactly round(fraction · those frames)) where one
+    touching pair, chosen at random, is merged: the second object's pixels take the first one's track."""
+
+
+@dataclass
+class InconsistencySpec:
+    """Cross-view inconsistency: a part of an object takes another object's id in some views."""
+
+    enabled: bool = False
+    frame_fraction: float = 0.3
+    """Fraction of the frames (exactly round(fraction · views), chosen at random) where one visible object,
+    chosen at random, gives a part of itself (cut as in `split`) to the track of the nearest other visible
+    object (smallest distance between their pixels)."""
+    part_fraction: tuple[float, float] = (0.2, 0.5)
+    """The share of the object's pixels that takes the other id (uniform in the range)."""
+
+
+@dataclass
+class BleedingSpec:
+    """Boundary bleeding across depth edges: the front object's mask spills onto what lies behind it."""
+
+    enabled: bool = False
+    frame_fraction: float = 0.5
+    """Fraction of the frames (exactly round(fraction · views), chosen at random) with bleeding."""
+    band_px: tuple[int, int] = (2, 6)
+    """In a bleeding frame each mask spills a random integer number of pixels in this range (per object and
+    frame) onto the pixels around it that lie behind it: the object or table behind, or the sky."""
+    min_depth_step: float = 0.02
+    """A pixel lies behind the mask when its true depth exceeds the depth of the nearest mask pixel by at
+    least this much (scene units): a depth edge, not the same surface."""
+
+
+@dataclass
 class TrackerSpec:
-    """Failure modes of SAM + DEVA tracking, applied in this order: switches, leakage, misses, spurious."""
+    """Failure modes of SAM + DEVA tracking, applied in this order: switches, split, merge, inconsistency,
+    bleeding, leakage, misses, spurious."""
 
     min_instance_px: int = 1
     """A track takes part in a frame (and can be dropped) when it has at least this many pixels."""
@@ -201,6 +253,30 @@ class TrackerSpec:
     reentry: ReentrySpec = field(default_factory=ReentrySpec)
     missed: MissedSpec = field(default_factory=MissedSpec)
     spurious: SpuriousSpec = field(default_factory=SpuriousSpec)
+    split: SplitSpec = field(default_factory=SplitSpec)
+    merge: MergeSpec = field(default_factory=MergeSpec)
+    inconsistency: InconsistencySpec = field(default_factory=InconsistencySpec)
+    bleeding: BleedingSpec = field(default_factory=BleedingSpec)
+
+
+FAILURE_MODES = ("bleeding", "inconsistency", "merge", "split", "swap", "leakage", "missed", "spurious", "reentry")
+"""Names of the tracker's failure modes (`swap` is `tracker.id_switch`), as `sadgs bench --failures` takes them."""
+
+
+def failure_section(name: str) -> str:
+    """The TrackerSpec field of a failure mode."""
+    return "id_switch" if name == "swap" else name
+
+
+def only_failures(spec: SceneSpec, names: tuple[str, ...]) -> SceneSpec:
+    """`spec` with exactly the named tracker failure modes on (at the spec's rates) and every other one off."""
+    unknown = [n for n in names if n not in FAILURE_MODES]
+    if unknown:
+        raise ValueError(f"unknown failure mode {unknown[0]!r} (use {', '.join(FAILURE_MODES)})")
+    tracker = spec.tracker
+    changes = {failure_section(n): dataclasses.replace(getattr(tracker, failure_section(n)), enabled=n in names)
+               for n in FAILURE_MODES}
+    return dataclasses.replace(spec, tracker=dataclasses.replace(tracker, **changes))
 
 
 @dataclass
@@ -330,15 +406,26 @@ def _validate(spec: SceneSpec) -> None:
         ("tracker.leakage.frame_fraction", tracker.leakage.frame_fraction),
         ("tracker.id_switch.run_fraction", tracker.id_switch.run_fraction),
         ("tracker.missed.rate", tracker.missed.rate),
+        ("tracker.split.frame_fraction", tracker.split.frame_fraction),
+        ("tracker.merge.frame_fraction", tracker.merge.frame_fraction),
+        ("tracker.inconsistency.frame_fraction", tracker.inconsistency.frame_fraction),
+        ("tracker.bleeding.frame_fraction", tracker.bleeding.frame_fraction),
         ("descriptions.outlier_rate", spec.descriptions.outlier_rate),
     ]:
         if not 0.0 <= rate <= 1.0:
             raise ValueError(f"{key}: {rate} is not in [0, 1]")
     if tracker.spurious.blobs_per_frame < 0:
         raise ValueError("tracker.spurious.blobs_per_frame: must be >= 0")
-    for key, (a, b) in [("tracker.leakage.grow_px", tracker.leakage.grow_px), ("tracker.spurious.radius_px", tracker.spurious.radius_px)]:
+    for key, (a, b) in [("tracker.leakage.grow_px", tracker.leakage.grow_px), ("tracker.spurious.radius_px", tracker.spurious.radius_px),
+                        ("tracker.bleeding.band_px", tracker.bleeding.band_px)]:
         if not 1 <= a <= b:
             raise ValueError(f"{key}: need 1 <= low <= high, got [{a}, {b}]")
+    for key, (a, b) in [("tracker.split.part_fraction", tracker.split.part_fraction),
+                        ("tracker.inconsistency.part_fraction", tracker.inconsistency.part_fraction)]:
+        if not 0.0 < a <= b < 1.0:
+            raise ValueError(f"{key}: need 0 < low <= high < 1, got [{a}, {b}]")
+    if tracker.bleeding.min_depth_step < 0:
+        raise ValueError("tracker.bleeding.min_depth_step: must be >= 0")
     for k, (a, b) in enumerate(tracker.id_switch.pairs):
         for name in (a, b):
             if name not in names:
@@ -399,4 +486,5 @@ def spec_to_dict(spec: SceneSpec) -> dict:
     return dataclasses.asdict(spec)
 
 
-__all__ = ["SceneSpec", "ObjectSpec", "PartSpec", "TextureSpec", "load_spec", "spec_from_dict", "spec_to_dict", "DEFAULT_SPEC"]
+__all__ = ["SceneSpec", "ObjectSpec", "PartSpec", "TextureSpec", "load_spec", "spec_from_dict", "spec_to_dict", "DEFAULT_SPEC",
+           "FAILURE_MODES", "only_failures"]

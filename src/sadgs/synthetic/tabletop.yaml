@@ -134,6 +134,11 @@ tracker:
   reentry: {enabled: true, object: orange}
   missed: {enabled: true, rate: 0.05}
   spurious: {enabled: true, blobs_per_frame: 0.5, radius_px: [2, 4]}
+  # the failure modes below are off in the demo scene; `sadgs bench synthetic --failures` switches them on one at a time
+  bleeding: {enabled: false, frame_fraction: 0.5, band_px: [2, 6], min_depth_step: 0.02}
+  inconsistency: {enabled: false, frame_fraction: 0.3, part_fraction: [0.2, 0.5]}
+  merge: {enabled: false, frame_fraction: 0.3}
+  split: {enabled: false, frame_fraction: 0.3, part_fraction: [0.3, 0.5]}
 
 descriptions:
   views_per_track: 8

@@ -5,9 +5,17 @@ others unchanged):
 1. track ids are a random permutation of 1..255 (DEVA's short ids), not the ground-truth ids;
 2. re-entry: one object gets a new track id when it becomes visible again after leaving the view;
 3. identity switches: each listed pair of objects swaps track ids over one contiguous run of frames;
-4. boundary leakage: in a fraction of the frames every mask grows a few pixels into its neighbours;
-5. missed detections: a fraction of the (frame, track) instances is dropped to background;
-6. spurious fragments: small discs with a visible track's id on ground-truth background.
+4. over-segmentation (split): in a fraction of the frames one object's far side (a straight cut) gets a
+   part track of its own;
+5. under-segmentation (merge): in a fraction of the frames where objects touch, one touching pair shares
+   the first object's track;
+6. cross-view inconsistency: in a fraction of the frames a part of one object takes the track of the
+   nearest other object;
+7. boundary bleeding across depth edges: in a fraction of the frames every mask spills a band of pixels
+   onto what lies behind it (true depth farther by at least a step): the object or table behind;
+8. boundary leakage: in a fraction of the frames every mask grows a few pixels into its neighbours;
+9. missed detections: a fraction of the (frame, track) instances is dropped to background;
+10. spurious fragments: small discs with a visible track's id on ground-truth background.
 """
 
 from __future__ import annotations
@@ -99,17 +107,67 @@ def _leak(mask: np.ndarray, rng: np.random.Generator, grow: tuple[int, int]) -> 
     return int(changed.sum())
 
 
+def _far_side(region: np.ndarray, rng: np.random.Generator, share_range: tuple[float, float]) -> np.ndarray:
+    """The pixels of `region` beyond a straight cut across a random direction, holding a random share of them."""
+    rows, cols = np.nonzero(region)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    share = rng.uniform(*share_range)
+    along = rows * np.sin(angle) + cols * np.cos(angle)
+    keep = int(round(share * rows.size))
+    part = np.zeros(region.shape, dtype=bool)
+    if keep > 0:
+        beyond = np.argsort(along, kind="stable")[-keep:]
+        part[rows[beyond], cols[beyond]] = True
+    return part
+
+
+def _touching_pairs(ids: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (a < b) of object ids whose pixels are 4-neighbours somewhere in the frame."""
+    pairs = set()
+    for a, b in ((ids[:, :-1], ids[:, 1:]), (ids[:-1, :], ids[1:, :])):
+        edge = (a != b) & (a > 0) & (b > 0)
+        lo, hi = np.minimum(a[edge], b[edge]), np.maximum(a[edge], b[edge])
+        pairs.update(zip(lo.tolist(), hi.tolist()))
+    return sorted(pairs)
+
+
+def _bleed(mask: np.ndarray, depth: np.ndarray, rng: np.random.Generator, band: tuple[int, int], step: float) -> np.ndarray:
+    """Every track's region spills up to a random band width onto the pixels around it that lie behind it (true
+    depth ≥ the nearest region pixel's + `step`), in place; a pixel goes to the nearest such track. Returns the
+    changed pixels."""
+    present = [int(t) for t in np.unique(mask) if t != 0]
+    best = np.full(mask.shape, np.inf)
+    winner = np.zeros(mask.shape, dtype=mask.dtype)
+    for track in present:
+        reach = int(rng.integers(band[0], band[1] + 1))
+        dist, (near_r, near_c) = ndimage.distance_transform_edt(mask != track, return_indices=True)
+        behind = depth >= depth[near_r, near_c] + step
+        take = (mask != track) & (dist <= reach) & behind & (dist < best)
+        best[take] = dist[take]
+        winner[take] = track
+    changed = winner != 0
+    mask[changed] = winner[changed]
+    return changed
+
+
+def _chosen_frames(rng: np.random.Generator, eligible: list[int], fraction: float, enabled: bool) -> list[int]:
+    """Exactly round(fraction · len(eligible)) of the eligible frames, at random, sorted."""
+    n = int(round(fraction * len(eligible))) if enabled else 0
+    return sorted(int(eligible[i]) for i in rng.choice(len(eligible), size=n, replace=False)) if n else []
+
+
 def _disc(shape: tuple[int, int], row: int, col: int, radius: int) -> np.ndarray:
     rr, cc = np.ogrid[: shape[0], : shape[1]]
     return (rr - row) ** 2 + (cc - col) ** 2 <= radius * radius
 
 
-def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> TrackerOutput:
-    """Turn exact per-frame object ids (0 = background, 1..K) into noisy 8-bit tracker masks."""
+def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int, gt_depth: list[np.ndarray] | None = None) -> TrackerOutput:
+    """Turn exact per-frame object ids (0 = background, 1..K) into noisy 8-bit tracker masks; bleeding needs the
+    true per-frame depth `gt_depth` (inf where a ray sees the sky)."""
     cfg = spec.tracker
     n_frames, n_objects = len(gt_ids), len(spec.objects)
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 0x7AC4]).spawn(5)]
-    rng_ids, rng_switch, rng_leak, rng_miss, rng_spur = streams
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 0x7AC4]).spawn(9)]
+    rng_ids, rng_switch, rng_leak, rng_miss, rng_spur, rng_split, rng_merge, rng_incons, rng_bleed = streams
 
     area = np.stack([np.bincount(ids.ravel(), minlength=n_objects + 1)[1:] for ids in gt_ids])
     visible = area >= max(1, cfg.min_instance_px)
@@ -133,6 +191,62 @@ def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> Tr
     for f, ids in enumerate(gt_ids):
         lut = np.concatenate([[0], track_of[f]]).astype(np.uint8)
         masks.append(lut[ids])
+
+    split_px = np.zeros(n_frames, dtype=np.int64)
+    splits: list[dict] = []
+    part_track: dict[int, int] = {}
+    for f in _chosen_frames(rng_split, list(range(n_frames)), cfg.split.frame_fraction, cfg.split.enabled):
+        objects = [k for k in range(n_objects) if visible[f, k]]
+        if not objects:
+            continue
+        k = int(rng_split.choice(objects))
+        if k not in part_track:
+            free = np.setdiff1d(np.arange(1, 256), np.array(sorted(owner) + sorted(part_track.values())))
+            part_track[k] = int(rng_split.choice(free))
+            owner[part_track[k]] = k + 1
+        part = _far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng_split, cfg.split.part_fraction)
+        masks[f][part] = part_track[k]
+        split_px[f] = int(part.sum())
+        splits.append({"frame": f, "object": spec.objects[k].name, "track": part_track[k], "px": split_px[f].item()})
+
+    merged_px = np.zeros(n_frames, dtype=np.int64)
+    merges: list[dict] = []
+    touching = {f: [(a, b) for a, b in _touching_pairs(gt_ids[f]) if visible[f, a - 1] and visible[f, b - 1]] for f in range(n_frames)}
+    merge_frames = _chosen_frames(rng_merge, [f for f in range(n_frames) if touching[f]], cfg.merge.frame_fraction, cfg.merge.enabled)
+    for f in merge_frames:
+        pair = touching[f][int(rng_merge.integers(len(touching[f])))]
+        keep, lose = (pair[0] - 1, pair[1] - 1) if rng_merge.random() < 0.5 else (pair[1] - 1, pair[0] - 1)
+        taken = masks[f] == track_of[f, lose]
+        masks[f][taken] = track_of[f, keep]
+        merged_px[f] = int(taken.sum())
+        merges.append({"frame": f, "objects": [spec.objects[keep].name, spec.objects[lose].name], "px": merged_px[f].item()})
+
+    inconsistent_px = np.zeros(n_frames, dtype=np.int64)
+    inconsistencies: list[dict] = []
+    inc = cfg.inconsistency
+    for f in _chosen_frames(rng_incons, list(range(n_frames)), inc.frame_fraction, inc.enabled):
+        objects = [k for k in range(n_objects) if visible[f, k]]
+        if len(objects) < 2:
+            continue
+        k = int(rng_incons.choice(objects))
+        dist = ndimage.distance_transform_edt(gt_ids[f] != k + 1)
+        other = min((j for j in objects if j != k), key=lambda j: (float(dist[gt_ids[f] == j + 1].min()), j))
+        part = _far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng_incons, inc.part_fraction)
+        masks[f][part] = track_of[f, other]
+        inconsistent_px[f] = int(part.sum())
+        inconsistencies.append({"frame": f, "object": spec.objects[k].name, "given_to": spec.objects[other].name,
+                                "px": inconsistent_px[f].item()})
+
+    bled_px = np.zeros(n_frames, dtype=np.int64)
+    bled_onto_background_px = np.zeros(n_frames, dtype=np.int64)
+    bl = cfg.bleeding
+    bleed_frames = _chosen_frames(rng_bleed, list(range(n_frames)), bl.frame_fraction, bl.enabled)
+    if bleed_frames and gt_depth is None:
+        raise ValueError("tracker bleeding needs the true depth of every frame")
+    for f in bleed_frames:
+        changed = _bleed(masks[f], gt_depth[f], rng_bleed, bl.band_px, bl.min_depth_step)
+        bled_px[f] = int(changed.sum())
+        bled_onto_background_px[f] = int((changed & (gt_ids[f] == 0)).sum())
 
     leak_cfg = cfg.leakage
     n_leak = int(round(leak_cfg.frame_fraction * n_frames)) if leak_cfg.enabled else 0
@@ -181,6 +295,12 @@ def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> Tr
                 "frame": f,
                 "leakage": f in leak_frames,
                 "leaked_px": int(leaked[f]),
+                "split_px": int(split_px[f]),
+                "merged_px": int(merged_px[f]),
+                "inconsistent_px": int(inconsistent_px[f]),
+                "bleeding": f in bleed_frames,
+                "bled_px": int(bled_px[f]),
+                "bled_onto_background_px": int(bled_onto_background_px[f]),
                 "switched_instances": len(switched),
                 "switched_tracks": switched,
                 "dropped_instances": len(dropped_by_frame.get(f, [])),
@@ -205,5 +325,11 @@ def simulate_tracker(spec: SceneSpec, gt_ids: list[np.ndarray], seed: int) -> Tr
         else {"object": spec.objects[reentry[0]].name, "frame": reentry[1], "old_track": int(pool[reentry[0]]), "new_track": int(pool[n_objects])},
         "instances": len(instances),
         "dropped": [[f, t] for f, t in dropped],
+        "splits": splits,
+        "merge_frames": merge_frames,
+        "merge_eligible_frames": sum(1 for f in range(n_frames) if touching[f]),
+        "merges": merges,
+        "inconsistencies": inconsistencies,
+        "bleed_frames": bleed_frames,
     }
     return TrackerOutput(masks, track_of, tracks, frames, events)
