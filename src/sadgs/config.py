@@ -175,8 +175,9 @@ class GSFLConfig:
     the depth step per pixel as a fraction of the depth, the same for a scene at any scale."""
     depth_lambda: float = 0.1
     """λ of the `absolute` term (the paper's 0.1)."""
-    relative_depth_lambda: float = 0.3
-    """λ of the `relative` term."""
+    relative_depth_lambda: float = 0.55
+    """λ of the `relative` term: gives a typical depth edge of a COLMAP-scale capture the factor the paper's λ = 0.1
+    gives it (`benchmarks/gsfl_depth_scale.py` on bird: 0.1 · p99 |∇D| / p99 |∇D|/D = 0.1 · 1.13 / 0.205)."""
     warmup_fraction: float = 0.25
     """GSFL starts after this fraction of the semantic iterations (paper: 5000 of 20000)."""
     ramp_fraction: float = 0.5

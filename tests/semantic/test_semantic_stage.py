@@ -192,3 +192,15 @@ def test_without_a_runtime_the_stage_follows_the_runs_recorded_one(tiny_run):
     metrics = run_semantic(tiny_run, tiny_config(3), progress=False)
     assert metrics["backend"] == "torch" and metrics["device"] == "cpu"
     assert run.load_config().runtime.backend == "torch"
+
+
+def test_negative_depth_lambda_is_a_one_line_error(tiny_run):
+    with pytest.raises(SadgsError, match="--semantic.gsfl.relative-depth-lambda must be >= 0"):
+        run_semantic(tiny_run, tiny_config(5, depth_term="relative", relative_depth_lambda=-0.5), TORCH, progress=False)
+    assert RunFolder(tiny_run).stage_status("semantic") is None
+
+
+def test_relative_depth_term_trains_and_is_recorded(tiny_run):
+    metrics = run_semantic(tiny_run, tiny_config(20, depth_term="relative"), TORCH, progress=False)
+    assert metrics["gsfl_depth_term"] == "relative"
+    assert RunFolder(tiny_run).load_config().semantic.gsfl.depth_term == "relative"

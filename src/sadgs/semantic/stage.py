@@ -34,6 +34,10 @@ def run_semantic(
     """
     if semantic.iterations <= 0:
         raise SadgsError(f"--semantic.iterations must be positive, got {semantic.iterations}")
+    for name in ("depth_lambda", "relative_depth_lambda"):
+        if getattr(semantic.gsfl, name) < 0:
+            raise SadgsError(f"--semantic.gsfl.{name.replace('_', '-')} must be >= 0 (a factor exp(−λ·edge) ≤ 1), "
+                             f"got {getattr(semantic.gsfl, name)}")
     run = RunFolder(run_dir)
     if not run.root.is_dir():
         raise input_error(run.root, "run folder not found", "create it with `sadgs geometry DATA --out RUN`")
