@@ -94,15 +94,19 @@ def test_bench_shares_geometry_and_priors_and_aggregates_over_seeds(demo_dir, to
     geometry_seconds = RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"]
     result = run_bench(bench, toy_config(), spec=toy_spec, seeds=1, variants=("SAD only", "SAD+GSFL"), progress=False)
     assert RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"] == geometry_seconds  # not retrained
+    summary = result["summary"]["spec"]
     for name in ("SAD only", "SAD+GSFL"):
         run = RunFolder(demo_dir / "variants" / name.lower().replace(" ", "_").replace("+", "_"))
         assert (run.root / "geometry").is_symlink() and run.is_complete("semantic")
-        assert 0.0 <= result["summary"][name]["miou"]["mean"] <= 1.0
-        assert result["summary"][name]["miou"]["std"] == 0.0 and result["summary"][name]["miou"]["seeds"] == 1
+        assert 0.0 <= summary[name]["miou"]["mean"] <= 1.0
+        assert summary[name]["miou"]["std"] == 0.0 and summary[name]["miou"]["seeds"] == 1
+        assert summary[name]["miou"]["per_seed"] == {"0": summary[name]["miou"]["mean"]}
     gsfl_flags = {name: json.loads((demo_dir / "variants" / slug / "semantic" / "metrics.json").read_text())["gsfl"]
                   for name, slug in (("SAD only", "sad_only"), ("SAD+GSFL", "sad_gsfl"))}
     assert gsfl_flags == {"SAD only": False, "SAD+GSFL": True}
-    assert result["summary"]["SAD only"]["label_error_before"]["mean"] is None  # no GSFL, no relabelling to count
+    assert summary["SAD only"]["label_error_before"]["mean"] is None  # no GSFL, no relabelling to count
+    assert summary["SAD only"]["gsfl_fixed_share"]["mean"] is None
+    assert 0.0 <= summary["SAD+GSFL"]["gsfl_fixed_share"]["mean"] <= 1.0
     table = (bench / "bench.md").read_text()
     assert "| SAD only |" in table and "| SAD+GSFL |" in table
     with pytest.raises(SadgsError, match="unknown variant"):
@@ -110,12 +114,48 @@ def test_bench_shares_geometry_and_priors_and_aggregates_over_seeds(demo_dir, to
 
 
 def test_bench_table_mean_and_sample_std():
-    per_seed = {"0": {"A": {"miou": 0.2, "loc_acc": 0.5, "label_error_before": None, "label_error_after": None}},
-                "1": {"A": {"miou": 0.4, "loc_acc": 0.7, "label_error_before": None, "label_error_after": None}}}
-    table, summary = bench_table(per_seed, ["A"])
+    metrics = (("miou", "mIoU"), ("loc_acc", "loc"), ("gsfl_fixed_share", "fixed"))
+    per_seed = {"0": {"A": {"miou": 0.2, "loc_acc": 0.5, "gsfl_fixed_share": None}},
+                "1": {"A": {"miou": 0.4, "loc_acc": 0.7, "gsfl_fixed_share": None}}}
+    table, summary = bench_table(per_seed, ["A"], metrics)
     assert summary["A"]["miou"]["mean"] == pytest.approx(0.3)
     assert summary["A"]["miou"]["std"] == pytest.approx(np.std([0.2, 0.4], ddof=1))
-    assert "| A | 30.0 ± 14.1 | 60.0 ± 14.1 | – | – |" in table
+    assert summary["A"]["miou"]["per_seed"] == {"0": 0.2, "1": 0.4}
+    assert "| A | 30.0 ± 14.1 | 60.0 ± 14.1 | – |" in table
+
+
+def test_bench_per_failure_mode_shares_the_seeds_geometry(demo_dir, toy_spec):
+    bench = demo_dir.parent
+    geometry_seconds = RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"]
+    result = run_bench(bench, toy_config(), spec=toy_spec, seeds=1, failures=("bleeding",), variants=("SAD+GSFL",),
+                       progress=False)
+    assert RunFolder(demo_dir).manifest()["stages"]["geometry"]["seconds"] == geometry_seconds  # not retrained
+    mode = demo_dir / "failures" / "bleeding"
+    assert (mode / "geometry").is_symlink() and (mode / "priors").is_dir() and not (mode / "priors").is_symlink()
+    totals = json.loads((mode / "scene" / "noise_report.json").read_text())["totals"]
+    assert totals["bleed_frames"] == round(0.5 * totals["frames"]) and totals["bled_px"] > 0
+    assert totals["leak_frames"] == totals["switched_instances"] == totals["dropped_instances"] == totals["spurious_blobs"] == 0
+    cell = RunFolder(mode / "variants" / "sad_gsfl")
+    assert cell.is_complete("semantic") and cell.data_path() == (mode / "scene").resolve()
+    numbers = result["per_seed"]["bleeding"]["0"]["SAD+GSFL"]
+    truth = json.loads((cell.root / "semantic" / "gsfl_truth.json").read_text())["total"]
+    assert numbers["gsfl_fixed_share"] == truth["fixed"] / truth["wrong"]
+    assert numbers["gsfl_broken_share"] == truth["broken"] / truth["right"]
+    assert numbers["wrong_on_background"] == truth["wrong_on_background"] / truth["wrong"] > 0  # bleeding onto the table
+    assert result["failures"] == ["bleeding"] and result["summary"]["bleeding"]["SAD+GSFL"]["miou"]["seeds"] == 1
+    assert (bench / "bench.png").is_file() and "## bleeding" in (bench / "bench.md").read_text()
+
+
+def test_bench_refuses_an_unknown_failure_mode_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([str(Path(sys.executable).with_name("sadgs")), "bench", "synthetic", "--out", str(tmp_path / "b"),
+                           "--failures", "bleeding", "blur"], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown failure mode 'blur' for --failures" in lines[0]
+    assert not (tmp_path / "b").exists()
 
 
 def test_variant_folder_links_the_base_stages(tmp_path):

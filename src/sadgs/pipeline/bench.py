@@ -1,10 +1,19 @@
-"""`sadgs bench synthetic`: the paper's ablations on generated demo scenes, as mean ± std over seeds.
+"""`sadgs bench synthetic`: the paper's ablations on generated demo scenes, per tracker failure mode, as mean ±
+std over seeds.
 
-Per seed, DIR/seed_<k> is a demo run folder (scene, geometry, priors), made once; each variant is a run folder
-DIR/seed_<k>/variants/<name> whose geometry/ and priors/ link to the shared ones, so only the semantic field
-is trained per variant. Every variant is scored with LERF-OVS on the held-out views; the tracker-label error
-before and after GSFL comes from the semantic stage's ground-truth accounting (GSFL variants only).
-Rerunning resumes: complete variants are not retrained.
+The unit of work is one cell (seed, failure mode, variant): a run folder whose semantic stage is trained and
+scored. Layout, so that each expensive thing is made once:
+
+    DIR/seed_<k>/                      the seed's demo run: its scene (the spec's own noise) and geometry, which
+                                       does not depend on the tracker noise (the images and sparse points are
+                                       the same for every mode)
+    DIR/seed_<k>/variants/<variant>/   a cell of the spec's own noise (no --failures): priors of seed_<k>
+    DIR/seed_<k>/failures/<mode>/      the scene with only that failure mode on (same seed) and its priors,
+                                       geometry linked to the seed's
+    DIR/seed_<k>/failures/<mode>/variants/<variant>/   a cell: geometry and priors linked, semantic + eval
+
+Every cell is scored with LERF-OVS on the held-out views; GSFL's fixed / broken pixels come from the semantic
+stage's ground-truth pass (GSFL variants only). Rerunning resumes: complete cells are not retrained.
 """
 
 from __future__ import annotations
@@ -30,47 +39,95 @@ from sadgs.config import (
     with_sections,
 )
 from sadgs.runs import RunFolder
+from sadgs.synthetic.spec import FAILURE_MODES
 
 
-def _gsfl(scfg: SemanticConfig, **changes: Any) -> SemanticConfig:
-    return dataclasses.replace(scfg, gsfl=dataclasses.replace(scfg.gsfl, **changes))
+def _gsfl(scfg: SemanticConfig, targets: str = "anchor", **changes: Any) -> SemanticConfig:
+    return dataclasses.replace(scfg, targets=targets, gsfl=dataclasses.replace(scfg.gsfl, **changes))
 
 
 VARIANTS: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {
-    "per-view targets": lambda s: _gsfl(dataclasses.replace(s, targets="per-view"), enabled=False),
-    "SAD only": lambda s: _gsfl(dataclasses.replace(s, targets="anchor"), enabled=False),
-    "SAD+GSFL": lambda s: _gsfl(dataclasses.replace(s, targets="anchor"), enabled=True),
-    "SAD+GSFL w/o gate 1": lambda s: _gsfl(dataclasses.replace(s, targets="anchor"), enabled=True, gate1=False),
-    "SAD+GSFL w/o gate 2": lambda s: _gsfl(dataclasses.replace(s, targets="anchor"), enabled=True, gate2=False),
-    "SAD+GSFL w/o gate 3": lambda s: _gsfl(dataclasses.replace(s, targets="anchor"), enabled=True, gate3=False),
+    "per-view targets": lambda s: _gsfl(s, "per-view", enabled=False),
+    "SAD only": lambda s: _gsfl(s, enabled=False),
+    "SAD+GSFL": lambda s: _gsfl(s, enabled=True),
+    "SAD+GSFL absolute ∇D": lambda s: _gsfl(s, enabled=True, depth_term="absolute"),
+    "SAD+GSFL relative ∇D/D": lambda s: _gsfl(s, enabled=True, depth_term="relative"),
+    "SAD+GSFL w/o gate 1": lambda s: _gsfl(s, enabled=True, gate1=False),
+    "SAD+GSFL w/o gate 2": lambda s: _gsfl(s, enabled=True, gate2=False),
+    "SAD+GSFL w/o gate 3": lambda s: _gsfl(s, enabled=True, gate3=False),
+    "SAD+GSFL w/o anchor EMA": lambda s: _gsfl(s, enabled=True, anchor_ema=False),
 }
-"""Benchmark variant → how it changes the semantic config (geometry and priors are shared)."""
+"""Benchmark variant → how it changes the semantic config (geometry and priors are shared). `SAD+GSFL` and the
+ablations keep the configured geometric term (`--semantic.gsfl.depth-term`); the two named ones set it."""
 
-METRICS = (("miou", "mIoU (%)"), ("loc_acc", "loc. acc. (%)"),
-           ("label_error_before", "tracker-label error before GSFL (%)"), ("label_error_after", "after GSFL (%)"))
+DEFAULT_VARIANTS = ("per-view targets", "SAD only", "SAD+GSFL", "SAD+GSFL w/o gate 1", "SAD+GSFL w/o gate 2",
+                    "SAD+GSFL w/o gate 3")
+FAILURE_CHOICES = FAILURE_MODES + ("all",)
+SPEC_NOISE = "spec"
+"""The mode name of cells made with the spec's own noise (no --failures)."""
+
+METRICS = (("miou", "mIoU (%)"), ("loc_acc", "loc. acc. (%)"), ("gsfl_fixed_share", "GSFL fixed (% of wrong)"),
+           ("gsfl_broken_share", "GSFL broke (% of right)"), ("gsfl_fixed_share_of_fixable", "fixed (% of wrong on objects)"),
+           ("stopped_gate1", "wrong: C ≥ τ_conf (%)"), ("stopped_gate2", "wrong: s* < τ_acc (%)"),
+           ("stopped_gate3", "wrong: margin < δ (%)"), ("wrong_on_background", "wrong on background (%)"),
+           ("label_error_before", "tracker-label error (%)"), ("label_error_after", "after GSFL (%)"))
+"""bench.json's per-cell numbers and their table headings. The `stopped_*` shares are of the tracker's wrong pixels
+in GSFL's final pass: not a candidate (Gate 1), candidate with s_k* < τ_acc (Gate 2's test), candidate with
+s_k* − s_(2) < δ (Gate 3's test; the last two overlap and are counted whether or not the gate is on);
+`wrong_on_background`: wrong pixels on true background, which GSFL cannot fix (it relabels only to an anchor)."""
 
 
 def variant_slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_").replace("__", "_")
+    slug = "".join(c if c.isalnum() else "_" for c in name.lower().replace("∇", "grad")).strip("_")
+    while "__" in slug:
+        slug = slug.replace("__", "_")
+    return slug
+
+
+def linked_run(root: Path, source: RunFolder, stages: Sequence[str], data: Path) -> RunFolder:
+    """A run folder at `root` whose `stages` are relative symlinks to `source`'s, made from the scene `data`."""
+    from sadgs.io import write_json
+
+    root.mkdir(parents=True, exist_ok=True)
+    for stage in stages:
+        link = root / stage
+        if not link.exists():
+            os.symlink(os.path.relpath(source.root / stage, root), link, target_is_directory=True)
+    run = RunFolder(root)
+    if not run.manifest_path.exists():
+        manifest = source.manifest()
+        write_json(run.manifest_path, {"data": str(Path(data).resolve()), "stages": {s: manifest["stages"][s] for s in stages}})
+        run.save_config(source.load_config())
+    return run
 
 
 def variant_folder(base: RunFolder, name: str) -> RunFolder:
-    """A run folder for one variant that shares the base run's geometry and priors (relative symlinks)."""
-    from sadgs.io import write_json
+    """A cell's run folder: shares the base run's geometry and priors."""
+    return linked_run(base.root / "variants" / variant_slug(name), base, ("geometry", "priors"), base.data_path())
 
-    root = base.root / "variants" / variant_slug(name)
-    root.mkdir(parents=True, exist_ok=True)
-    for stage in ("geometry", "priors"):
-        link = root / stage
-        if not link.exists():
-            os.symlink(os.path.relpath(base.root / stage, root), link, target_is_directory=True)
-    run = RunFolder(root)
-    if not run.manifest_path.exists():
-        manifest = base.manifest()
-        write_json(run.manifest_path, {"data": manifest["data"],
-                                       "stages": {s: manifest["stages"][s] for s in ("geometry", "priors")}})
-        run.save_config(base.load_config())
-    return run
+
+def failure_run(base: RunFolder, mode: str, spec_path: Optional[Path], seed: int, progress: bool) -> tuple[Path, Path, RunFolder]:
+    """DIR/seed_k/failures/<mode>: the scene with only `mode` on (`all`: every mode) made once, geometry linked to
+    the seed's; returns (scene folder, its LERF-OVS labels, the run)."""
+    from sadgs.errors import SadgsError
+    from sadgs.synthetic import generate_scene, load_spec
+    from sadgs.synthetic.spec import only_failures
+
+    root = base.root / "failures" / mode
+    scene_dir = root / "scene"
+    spec = only_failures(load_spec(spec_path), FAILURE_MODES if mode == "all" else (mode,))
+    run = linked_run(root, base, ("geometry",), scene_dir)
+    wanted = {"seed": seed, "spec": str(Path(spec_path).resolve()) if spec_path else "default", "failures": mode}
+    if run.is_complete("scene"):
+        made = run.manifest()["stages"]["scene"].get("metrics", {})
+        if {k: made.get(k) for k in wanted} != wanted:
+            raise SadgsError(f"{root}: holds the scene of {made}, not {wanted} (pass another --out)")
+    else:
+        with run.stage("scene") as record:
+            summary = generate_scene(spec, seed, scene_dir, spec_path=spec_path, overwrite=True, progress=progress)
+            record.output(scene_dir / "synth.json")
+            record.metrics.update(wanted, wrong_foreground_fraction=summary["wrong_foreground_fraction"])
+    return scene_dir, scene_dir / "label" / spec.scene, run
 
 
 def _mean_std(values: Sequence[Optional[float]]) -> tuple[Optional[float], Optional[float], int]:
@@ -81,30 +138,87 @@ def _mean_std(values: Sequence[Optional[float]]) -> tuple[Optional[float], Optio
     return float(np.mean(present)), float(np.std(present, ddof=1)) if len(present) > 1 else 0.0, len(present)
 
 
-def variant_numbers(run: RunFolder) -> dict[str, Optional[float]]:
+def cell_numbers(run: RunFolder) -> dict[str, Optional[float]]:
+    """One cell's numbers (`METRICS`) from its report and GSFL's ground-truth counts."""
     from sadgs.pipeline.report import report_numbers
 
     sem = report_numbers(run)["semantic"]
-    return {"miou": sem["miou"], "loc_acc": sem["loc_acc"], "label_error_before": sem["tracker_label_error_before"],
-            "label_error_after": sem["tracker_label_error_after"]}
+    truth = sem.get("gsfl_truth")
+    numbers: dict[str, Optional[float]] = {"miou": sem["miou"], "loc_acc": sem["loc_acc"],
+                                           "label_error_before": sem["tracker_label_error_before"],
+                                           "label_error_after": sem["tracker_label_error_after"]}
+    wrong = truth["wrong"] if truth else 0
+    fixable = wrong - truth["wrong_on_background"] if truth else 0
+
+    def share(count: str, of: int) -> Optional[float]:
+        return truth[count] / of if truth and of else None
+
+    numbers.update(
+        gsfl_fixed_share=share("fixed", wrong),
+        gsfl_broken_share=share("broken", truth["right"]) if truth else None,
+        gsfl_fixed_share_of_fixable=share("fixed", fixable),
+        stopped_gate1=share("wrong_not_candidate", wrong),
+        stopped_gate2=share("wrong_low_similarity", wrong),
+        stopped_gate3=share("wrong_small_margin", wrong),
+        wrong_on_background=share("wrong_on_background", wrong),
+    )
+    return numbers
 
 
-def bench_table(per_seed: dict[str, dict[str, dict[str, Optional[float]]]], variants: Sequence[str]) -> tuple[str, dict]:
-    """Markdown table and JSON summary of mean ± std over seeds per variant and metric."""
+def bench_table(per_seed: dict[str, dict[str, dict[str, Optional[float]]]], variants: Sequence[str],
+                metrics: Sequence[tuple[str, str]] = METRICS) -> tuple[str, dict]:
+    """Markdown table and JSON summary (mean, std, seeds, per_seed) over seeds per variant and metric."""
     summary: dict[str, dict[str, Any]] = {}
     rows = []
     for name in variants:
         summary[name] = {}
         cells = [name]
-        for key, _ in METRICS:
-            mean, std, n = _mean_std([per_seed[seed][name][key] for seed in per_seed if name in per_seed[seed]])
-            summary[name][key] = {"mean": mean, "std": std, "seeds": n}
+        for key, _ in metrics:
+            values = {seed: per_seed[seed][name][key] for seed in per_seed if name in per_seed[seed]}
+            mean, std, n = _mean_std(list(values.values()))
+            summary[name][key] = {"mean": mean, "std": std, "seeds": n, "per_seed": values}
             cells.append("–" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}")
         rows.append(cells)
-    header = ["variant"] + [label for _, label in METRICS]
+    header = ["variant"] + [label for _, label in metrics]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n", summary
+
+
+def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequence[str]) -> None:
+    """Per failure mode: mIoU and localization per variant, and GSFL's fixed / broken shares (mean ± std over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sadgs.io import atomic_path
+
+    modes = list(summary)
+    fig, axes = plt.subplots(len(modes), 2, figsize=(16, 4.2 * len(modes)), squeeze=False)
+    y = np.arange(len(variants))
+    for row, mode in enumerate(modes):
+        cells = summary[mode]
+
+        def bars(ax, keys: Sequence[tuple[str, str, str]], title: str) -> None:
+            height = 0.8 / len(keys)
+            for i, (key, label, colour) in enumerate(keys):
+                mean = [100 * (cells[v][key]["mean"] or 0.0) for v in variants]
+                std = [100 * (cells[v][key]["std"] or 0.0) for v in variants]
+                ax.barh(y + (i - (len(keys) - 1) / 2) * height, mean, height, xerr=std, label=label, color=colour, capsize=3)
+            ax.set_yticks(y, variants, fontsize=11)
+            ax.invert_yaxis()
+            ax.set_title(f"{mode}: {title}", fontsize=13)
+            ax.grid(axis="x", alpha=0.3)
+            ax.legend(fontsize=10, loc="lower right")
+
+        bars(axes[row, 0], [("miou", "mIoU", "#1f77b4"), ("loc_acc", "localization", "#9ecae1")], "held-out LERF-OVS (%)")
+        bars(axes[row, 1], [("gsfl_fixed_share", "fixed (% of wrong pixels)", "#2ca02c"),
+                            ("gsfl_broken_share", "broken (% of right pixels)", "#d62728")], "GSFL vs ground truth (%)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def run_bench(
@@ -113,10 +227,12 @@ def run_bench(
     *,
     spec: Optional[Path] = None,
     seeds: int = 3,
-    variants: Sequence[str] = tuple(VARIANTS),
+    variants: Sequence[str] = DEFAULT_VARIANTS,
+    failures: Sequence[str] = (),
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Every (seed, variant) run into `out`; writes out/bench.json and out/bench.md and returns the JSON."""
+    """Every cell (seed × failure mode × variant) into `out`; writes out/bench.json, out/bench.md and out/bench.png
+    and returns the JSON. No `failures`: one mode, the spec's own noise."""
     from sadgs.errors import SadgsError
     from sadgs.io import write_json, write_text
     from sadgs.pipeline.demo import demo_config, ensure_scene
@@ -125,50 +241,76 @@ def run_bench(
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SadgsError(f"unknown variant {unknown[0]!r} (variants: {', '.join(VARIANTS)})")
+    bad = [f for f in failures if f not in FAILURE_CHOICES]
+    if bad:
+        raise SadgsError(f"unknown failure mode {bad[0]!r} for --failures (choose from: {', '.join(FAILURE_CHOICES)})")
     if seeds < 1:
         raise SadgsError(f"--seeds must be at least 1, got {seeds}")
-    per_seed: dict[str, dict[str, dict[str, Optional[float]]]] = {}
+    modes = list(dict.fromkeys(failures)) or [SPEC_NOISE]
+    per_seed: dict[str, dict[str, dict[str, dict[str, Optional[float]]]]] = {m: {} for m in modes}
     seconds: dict[str, dict[str, float]] = {}
     for seed in range(seeds):
         base = RunFolder(Path(out) / f"seed_{seed}")
         scene_dir, labels = ensure_scene(base, spec, seed, progress)
         seed_cfg = demo_config(scene_dir, labels, cfg)
-        print(f"sadgs bench: seed {seed}: geometry and priors", flush=True)
-        seconds[str(seed)] = run_pipeline(scene_dir, base.root, seed_cfg, progress=progress,
-                                          stop_after="priors")
-        per_seed[str(seed)] = {}
-        for name in variants:
-            run = variant_folder(base, name)
-            print(f"sadgs bench: seed {seed}: {name}", flush=True)
-            variant_cfg = dataclasses.replace(seed_cfg, semantic=VARIANTS[name](seed_cfg.semantic))
-            ran = run_pipeline(scene_dir, run.root, variant_cfg, progress=progress)
-            seconds[str(seed)].update({f"{name}: {k}": v for k, v in ran.items()})
-            per_seed[str(seed)][name] = variant_numbers(run)
-    table, summary = bench_table(per_seed, variants)
+        stop = "priors" if SPEC_NOISE in modes else "geometry"
+        print(f"sadgs bench: seed {seed}: {'geometry and priors' if stop == 'priors' else 'geometry'}", flush=True)
+        seconds[str(seed)] = run_pipeline(scene_dir, base.root, seed_cfg, progress=progress, stop_after=stop)
+        for mode in modes:
+            if mode == SPEC_NOISE:
+                mode_run, mode_cfg, mode_scene = base, seed_cfg, scene_dir
+            else:
+                mode_scene, mode_labels, mode_run = failure_run(base, mode, spec, seed, progress)
+                mode_cfg = demo_config(mode_scene, mode_labels, cfg)
+                print(f"sadgs bench: seed {seed}: {mode}: priors", flush=True)
+                ran = run_pipeline(mode_scene, mode_run.root, mode_cfg, progress=progress, stop_after="priors")
+                seconds[str(seed)].update({f"{mode}: {k}": v for k, v in ran.items()})
+            per_seed[mode][str(seed)] = {}
+            for name in variants:
+                run = variant_folder(mode_run, name)
+                print(f"sadgs bench: seed {seed}: {mode}: {name}", flush=True)
+                variant_cfg = dataclasses.replace(mode_cfg, semantic=VARIANTS[name](mode_cfg.semantic))
+                ran = run_pipeline(mode_scene, run.root, variant_cfg, progress=progress)
+                seconds[str(seed)].update({f"{mode}: {name}: {k}": v for k, v in ran.items()})
+                per_seed[mode][str(seed)][name] = cell_numbers(run)
+    tables, summary = {}, {}
+    for mode in modes:
+        tables[mode], summary[mode] = bench_table(per_seed[mode], variants)
+    depth_terms = {name: VARIANTS[name](cfg.semantic).gsfl.depth_term for name in variants}
     result = {"protocol": "lerf-ovs", "frames": "test", "seeds": seeds, "spec": str(spec) if spec else "default",
+              "failures": modes, "variants": list(variants), "depth_term": depth_terms,
               "semantic_iterations": cfg.semantic.iterations, "geometry_iterations": cfg.geometry.iterations,
-              "std": "sample standard deviation over seeds (ddof = 1)", "summary": summary, "per_seed": per_seed,
-              "seconds": seconds}
+              "std": "sample standard deviation over seeds (ddof = 1)",
+              "shares": "gsfl_fixed_share = fixed / tracker-wrong pixels, gsfl_broken_share = broken / tracker-right "
+                        "pixels (tracker foreground with an anchor, GSFL's final pass over the training views)",
+              "summary": summary, "per_seed": per_seed, "seconds": seconds}
     write_json(Path(out) / "bench.json", result)
-    write_text(Path(out) / "bench.md",
-               f"# sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n\n{table}")
+    plot_bench(Path(out) / "bench.png", summary, variants)
+    title = f"# sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n"
+    body = "".join(f"\n## {mode if mode != SPEC_NOISE else 'the spec’s own noise'}\n\n{tables[mode]}" for mode in modes)
+    write_text(Path(out) / "bench.md", title + body + "\n![bench](bench.png)\n")
     return result
 
 
 @dataclass
 class BenchCommand:
-    """Synthetic benchmark on generated demo scenes (seeds 0..N−1): per-view targets, SAD only, SAD+GSFL and
-    SAD+GSFL without each gate; held-out LERF-OVS mIoU and localization, tracker-label error before/after GSFL."""
+    """Synthetic benchmark on generated demo scenes (seeds 0..N−1), per tracker failure mode: per-view targets, SAD
+    only, SAD+GSFL (either geometric term), without each gate or the anchor EMA; held-out LERF-OVS mIoU and
+    localization, GSFL's fixed and broken pixels against ground truth and where the wrong ones were stopped."""
 
     suite: tyro.conf.Positional[Literal["synthetic"]]
     """Benchmark suite (only `synthetic`: the generated tabletop scenes)."""
     out: Path
-    """Folder for the per-seed runs, bench.md and bench.json."""
+    """Folder for the per-seed runs, bench.md, bench.png and bench.json."""
     spec: Optional[Path] = None
     """Synthetic scene spec (YAML); default: the shipped tabletop spec."""
     seeds: int = 3
-    variants: tuple[str, ...] = tuple(VARIANTS)
-    """Variants to run (default: all)."""
+    failures: tuple[str, ...] = ()
+    """Failure modes, one scene each with only that mode on at the spec's rates (`all`: every mode together):
+    bleeding, inconsistency, merge, split, swap, leakage, missed, spurious, reentry, all. None: the spec's own noise."""
+    variants: tuple[str, ...] = DEFAULT_VARIANTS
+    """Variants to run: per-view targets, SAD only, SAD+GSFL, SAD+GSFL absolute ∇D, SAD+GSFL relative ∇D/D,
+    SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA."""
     preset: PresetName = "demo"
     """Starting values of every run: `demo` (small and fast, deterministic) or `paper`."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
@@ -179,7 +321,7 @@ class BenchCommand:
 
     def run(self) -> int:
         cfg = with_sections(preset(self.preset), self)
-        run_bench(self.out, cfg, spec=self.spec, seeds=self.seeds, variants=self.variants)
+        run_bench(self.out, cfg, spec=self.spec, seeds=self.seeds, variants=self.variants, failures=self.failures)
         print((self.out / "bench.md").read_text())
         print(f"wrote {self.out / 'bench.json'}")
         return 0
