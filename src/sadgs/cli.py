@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("sadgs.viewer.command:ViewCommand", "open a run in the browser: splats, cameras, text queries that light up objects, export"),
     "eval": ("sadgs.evaluation.run_eval:EvalCommand", "score a run with a published protocol (lerf-ovs, 3d-ovs, ...), optionally sweep T and f_fg"),
     "eval-maps": ("sadgs.evaluation.commands:EvalMapsCommand", "score saved relevancy maps with a published protocol (lerf-ovs, 3d-ovs, ...)"),
+    "batch": ("sadgs.pipeline.batch:BatchCommand", "run every scene of a manifest (one after another or on Ray) into run folders and one summary table"),
     "bench": ("sadgs.pipeline.bench:BenchCommand", "synthetic benchmark per tracker failure mode: per-view targets, SAD, SAD+GSFL, gate and EMA ablations over seeds"),
     "doctor": ("sadgs.doctor:DoctorCommand", "check the environment (torch, CUDA, compiler, optional extras)"),
 }

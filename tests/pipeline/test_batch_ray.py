@@ -1,0 +1,141 @@
+"""`sadgs batch` with real Ray started locally, through the installed `sadgs` command.
+
+Three tiny synthetic scenes (40×30, 10 views, 10 geometry and semantic iterations through per-scene
+overrides) and a scene whose data path is broken: the broken one is failed with its message, the others
+complete with the metrics of a sequential run; a rerun skips every complete scene. A worker killed
+(SIGKILL) while its scene trains geometry is retried and the retry resumes from the geometry checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+sys.path.insert(0, str(Path(__file__).parent))
+from batch_scenes import TINY_ITERATIONS, tiny_scene, write_tiny_spec  # noqa: E402
+
+pytest.importorskip("ray")
+
+SADGS = str(Path(sys.executable).parent / "sadgs")
+METRICS = ("miou", "loc_acc", "psnr")
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> list[Path]:
+    root = tmp_path_factory.mktemp("batch_scenes")
+    spec = write_tiny_spec(root / "tiny.yaml")
+    return [tiny_scene(spec, seed, root / f"scene_{seed}") for seed in range(3)]
+
+
+def write_manifest(path: Path, scenes: list[dict], **defaults) -> Path:
+    path.write_text(yaml.safe_dump({"defaults": {"preset": "demo", "runtime": {"threads": 1}, **defaults},
+                                    "scenes": scenes}))
+    return path
+
+
+def sadgs(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([SADGS, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_ray_batch_fails_the_broken_scene_matches_sequential_and_skips_on_rerun(scenes, tmp_path):
+    import torch
+
+    entries = [{"name": n, "data": str(s), "overrides": TINY_ITERATIONS} for n, s in zip("abc", scenes)]
+    entries[2]["overrides"] = {"geometry": {"iterations": 12}, "semantic": {"iterations": 10}}
+    entries.append({"name": "broken", "data": str(tmp_path / "nowhere")})
+    cuda_scene = not torch.cuda.is_available()
+    if cuda_scene:  # this machine's local Ray has no GPU: a scene that asks for one is reported, not queued
+        entries.append({"name": "gpu", "data": str(scenes[0]),
+                        "overrides": {**TINY_ITERATIONS, "runtime": {"device": "cuda"}}})
+    manifest = write_manifest(tmp_path / "batch.yaml", entries)
+
+    out = tmp_path / "ray"
+    done = sadgs("batch", manifest, "--out", out, "--ray", "local", "--max-parallel", "2")
+    assert done.returncode == 1, done.stderr
+    result = summary(out)
+    scenes_of = result["scenes"]
+    assert [scenes_of[n]["status"] for n in "abc"] == ["complete"] * 3
+    broken = scenes_of["broken"]
+    assert broken["status"] == "failed" and broken["error"] == (
+        f"scenes[3] (broken): data {tmp_path / 'nowhere'}: scene folder not found (fix its data path in the manifest)")
+    assert f"sadgs batch: broken: failed: {broken['error']}" in done.stderr
+    if cuda_scene:
+        assert scenes_of["gpu"]["status"] == "failed" and "needs a GPU and the Ray cluster has none" in scenes_of["gpu"]["error"]
+        assert not (out / "gpu").exists()
+    for name in "abc":
+        record, run = scenes_of[name], out / name
+        assert record["attempts"] == 1 and not record["skipped"] and record["miou"] is not None
+        report = json.loads((run / "report.json").read_text())
+        assert record["miou"] == report["semantic"]["miou"] and record["psnr"] == report["geometry"]["psnr"]
+        recorded = json.loads((run / "config.json").read_text())
+        assert recorded["geometry"]["iterations"] == (12 if name == "c" else 10)
+        assert recorded["runtime"]["threads"] == 1 and recorded["evaluation"]["frames"] == "test"
+        assert "sadgs run: [4/4] eval-lerf-ovs: done" in (out / f"{name}.log").read_text()
+    mean = result["mean"]
+    assert mean["complete"] == 3 and mean["miou"] == pytest.approx(sum(scenes_of[n]["miou"] for n in "abc") / 3)
+    table = (out / "summary.md").read_text()
+    assert re.search(r"^\| a \| complete \| \d+\.\d \|", table, re.M) and "| broken | failed |" in table
+    assert (out / "summary_miou.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    sequential = tmp_path / "sequential"
+    alone = sadgs("batch", manifest, "--out", sequential)
+    assert alone.returncode == 1, alone.stderr
+    for name in "abc":
+        assert {k: summary(sequential)["scenes"][name][k] for k in METRICS} == {k: scenes_of[name][k] for k in METRICS}
+
+    manifests = {name: (out / name / "manifest.json").read_bytes() for name in "abc"}
+    again = sadgs("batch", manifest, "--out", out, "--ray", "local", "--max-parallel", "2")
+    assert again.returncode == 1
+    for name in "abc":
+        assert f"sadgs batch: {name}: complete, skipped" in again.stderr
+        assert summary(out)["scenes"][name]["skipped"] and (out / name / "manifest.json").read_bytes() == manifests[name]
+        assert {k: summary(out)["scenes"][name][k] for k in METRICS} == {k: scenes_of[name][k] for k in METRICS}
+
+
+def wait_for(condition, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.time() + timeout
+    while not condition():
+        if proc.poll() is not None:
+            raise AssertionError(f"sadgs batch ended early: {proc.communicate()}")
+        if time.time() > deadline:
+            proc.kill()
+            raise AssertionError("timed out waiting for the scene to train")
+        time.sleep(0.05)
+
+
+LONG_GEOMETRY = {"geometry": {"iterations": 400, "checkpoint_every": 10}, "semantic": {"iterations": 10}}
+"""Long enough (seconds) to kill the scene's process while geometry trains, after its first checkpoint."""
+
+
+def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(scenes, tmp_path):
+    manifest = write_manifest(tmp_path / "batch.yaml", [{"name": "k", "data": str(scenes[0]), "overrides": LONG_GEOMETRY}])
+    out = tmp_path / "out"
+    log = out / "k.log"
+    proc = subprocess.Popen([SADGS, "batch", str(manifest), "--out", str(out), "--ray", "local"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (out / "k" / "geometry" / "checkpoint.pt").is_file() and log.is_file(), proc)
+    pid = int(re.search(r"attempt 1, pid (\d+)", log.read_text()).group(1))
+    assert pid != proc.pid
+    os.kill(pid, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr
+    assert "sadgs batch: k: attempt 1 failed (its Ray worker died" in stderr
+    record = summary(out)["scenes"]["k"]
+    assert record["status"] == "complete" and record["attempts"] == 2
+    second = log.read_text().split("attempt 2, pid ")[1]
+    assert "sadgs run: [1/4] geometry: resuming" in second and "[4/4] eval-lerf-ovs: done" in second
+    manifest_stages = json.loads((out / "k" / "manifest.json").read_text())["stages"]
+    assert manifest_stages["geometry"]["metrics"]["iterations"] == 400
