@@ -116,7 +116,7 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 120.0) -> None:
         time.sleep(0.05)
 
 
-LONG_GEOMETRY = {"geometry": {"iterations": 400, "checkpoint_every": 10}, "semantic": {"iterations": 10}}
+LONG_GEOMETRY = {"geometry": {"iterations": 150, "checkpoint_every": 5}, "semantic": {"iterations": 10}}
 """Long enough (seconds) to kill the scene's process while geometry trains, after its first checkpoint."""
 
 
@@ -138,4 +138,31 @@ def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(scenes, tmp_
     second = log.read_text().split("attempt 2, pid ")[1]
     assert "sadgs run: [1/4] geometry: resuming" in second and "[4/4] eval-lerf-ovs: done" in second
     manifest_stages = json.loads((out / "k" / "manifest.json").read_text())["stages"]
-    assert manifest_stages["geometry"]["metrics"]["iterations"] == 400
+    assert manifest_stages["geometry"]["metrics"]["iterations"] == 150
+
+
+def test_ctrl_c_cancels_the_running_scene_and_a_rerun_continues_it(scenes, tmp_path):
+    """Ctrl-C on `sadgs batch --ray local` kills the scene's worker, leaves its stage resumable and exits 130; the
+    same batch rerun (here without Ray) continues the scene from its checkpoint."""
+    manifest = write_manifest(tmp_path / "batch.yaml", [{"name": "k", "data": str(scenes[1]), "overrides": LONG_GEOMETRY}])
+    out = tmp_path / "out"
+    log = out / "k.log"
+    proc = subprocess.Popen([SADGS, "batch", str(manifest), "--out", str(out), "--ray", "local"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (out / "k" / "geometry" / "checkpoint.pt").is_file() and log.is_file(), proc)
+    pid = int(re.search(r"attempt 1, pid (\d+)", log.read_text()).group(1))
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert stderr.strip().endswith("sadgs: interrupted (rerun the same command to continue)")
+    assert summary(out)["scenes"]["k"]["status"] == "interrupted"
+    deadline = time.time() + 30
+    while Path(f"/proc/{pid}").exists() and time.time() < deadline:  # the cancelled worker is gone
+        time.sleep(0.1)
+    assert not Path(f"/proc/{pid}").exists()
+    assert json.loads((out / "k" / "manifest.json").read_text())["stages"]["geometry"]["status"] in ("running", "interrupted")
+
+    again = sadgs("batch", manifest, "--out", out)
+    assert again.returncode == 0, again.stderr
+    assert summary(out)["scenes"]["k"]["status"] == "complete"
+    assert "sadgs run: [1/4] geometry: resuming" in log.read_text().split("attempt 1, pid ")[-1]

@@ -243,7 +243,6 @@ def run_batch(
     if out.is_file() or RunFolder(out).has_config():
         raise SadgsError(f"{out}: is {'a file' if out.is_file() else 'a run folder'}, not a batch folder "
                          "(pass another --out)")
-    out.mkdir(parents=True, exist_ok=True)
     stream = sys.stderr
     records: dict[str, dict[str, Any]] = {}
     todo: list[SceneEntry] = []
@@ -262,7 +261,6 @@ def run_batch(
         else:
             records[entry.name] = scene_record("pending", run=root)
             todo.append(entry)
-    write_summary(out, manifest.path, records)
     if todo:
         executor: Executor
         if ray is None:
@@ -272,6 +270,8 @@ def run_batch(
 
             executor = RayExecutor(ray, out, cpus_per_scene)
         try:
+            out.mkdir(parents=True, exist_ok=True)
+            write_summary(out, manifest.path, records)
             _run_jobs(executor, todo, records, out, manifest.path, max_parallel, retries, progress, stream)
         finally:
             executor.close()

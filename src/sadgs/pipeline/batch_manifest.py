@@ -17,7 +17,8 @@
         overrides: {semantic: {iterations: 10000}}   # optional config sections, nested
 
 Relative paths are read from the manifest's folder. A synthetic scene written by `sadgs synth` (a folder with
-synth.json) is scored, without `labels`, on its own LERF-OVS labels on the held-out views, like `sadgs demo`.
+synth.json) is scored, without `labels`, on its own LERF-OVS labels on the held-out views, like `sadgs demo`
+(the defaults' protocol and frames are for real labels; the scene's own `protocol`/`frames` still apply).
 A manifest that cannot be read, an unknown top-level or defaults key, or two scenes with one name stop the
 batch (one-line error). A problem in one scene (an unknown key or setting, a value of the wrong type, a
 missing data or labels folder) marks that scene failed with its message; the others go on.
@@ -203,7 +204,7 @@ def _scene(raw: Any, index: int, base_cfg: PipelineConfig, defaults: dict[str, A
         elif labels is not None:
             evaluation = dataclasses.replace(evaluation, labels=labels)
         for key in ("protocol", "frames"):
-            value = raw.get(key, defaults.get(key))
+            value = raw.get(key, defaults.get(key) if synthetic is None else None)
             if value is not None:
                 hint = typing.get_type_hints(type(evaluation))[key]
                 evaluation = dataclasses.replace(evaluation, **{key: _checked(value, hint, f"{entry.where}.{key}", base)})
@@ -252,7 +253,7 @@ def load_manifest(path: Path) -> Manifest:
         manifest.scenes.append(_scene(scene, index, cfg, defaults, base))
     names = [s.name for s in manifest.scenes]
     for entry in manifest.scenes:
-        if names.count(entry.name) > 1:
+        if NAME_PATTERN.match(entry.name) and names.count(entry.name) > 1:
             raise input_error(path, f"two scenes are named {entry.name!r}", "each scene's name is its run folder")
         if not NAME_PATTERN.match(entry.name) and entry.error is None:
             entry.error = (f"{entry.where}: name {entry.name!r} is not a folder name "
