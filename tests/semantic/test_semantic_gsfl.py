@@ -168,8 +168,11 @@ def test_relative_depth_term_is_scale_free_and_absolute_is_not():
     # |∇D| = 0.5 at the two pixels beside the step, where D = 1 and 2
     assert depth_edge(depth, "relative")[0].tolist() == [0.0, 0.5, 0.25, 0.0]
     assert depth_edge(torch.tensor([[0.0, 1.0]]), "relative")[0].tolist() == [0.0, 1.0]  # D = 0: no Gaussian seen
+    # features exactly on their labels' anchors: cos = 1, so C is the geometric factor itself
     loop = GeoSemanticFeedback(GSFLConfig(depth_term="relative", relative_depth_lambda=2.0), 10, torch.eye(3))
-    torch.testing.assert_close(loop.geometric_factor(depth)[0], torch.exp(-2.0 * torch.tensor([0.0, 0.5, 0.25, 0.0])))
+    labels = torch.tensor([0, 1, 2, 0])
+    result = loop.refine(torch.eye(3)[labels], labels, depth, torch.arange(4), step=0)
+    assert result.mean_consistency == pytest.approx(float(torch.exp(-2.0 * torch.tensor([0.0, 0.5, 0.25, 0.0])).mean()))
 
 
 def run_loop(loop, steps):

@@ -19,7 +19,7 @@ when the scene is scaled (a pixel where D ≤ 0, i.e. no Gaussian seen, gets |�
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from sadgs.config import GSFLConfig
+from sadgs.semantic.truth import count_truth
 
 
 # ---- schedule ---------------------------------------------------------------------------------------
@@ -216,8 +217,6 @@ class ViewFeedback:
     tau_conf: float
     active: bool
     refinement: Refinement | None
-    factor: torch.Tensor = field(repr=False, default_factory=lambda: torch.empty(0))
-    """(P,) the geometric factor exp(−λ·edge) at the view's foreground pixels."""
 
 
 DIAGNOSTIC_COLUMNS = ("step", "view", "active", "tau_conf", "mean_consistency", "update_rate", "fixed", "broken")
@@ -249,10 +248,6 @@ class GeoSemanticFeedback:
         """λ of the configured geometric term."""
         return self.cfg.depth_lambda if self.cfg.depth_term == "absolute" else self.cfg.relative_depth_lambda
 
-    def geometric_factor(self, depth: torch.Tensor) -> torch.Tensor:
-        """H×W exp(−λ·edge) of a rendered depth map."""
-        return torch.exp(-self.depth_lambda * depth_edge(depth, self.cfg.depth_term))
-
     @torch.no_grad()
     def refine(self, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor, foreground: torch.Tensor,
                step: int) -> ViewFeedback:
@@ -269,14 +264,13 @@ class GeoSemanticFeedback:
         edge = depth_edge(depth, self.cfg.depth_term).reshape(-1)[foreground]
         similarity = anchor_similarity(projected.detach(), self.anchors)
         score = consistency_score(similarity, labels, edge, self.depth_lambda)
-        factor = torch.exp(-self.depth_lambda * edge)
         if not active:
-            return ViewFeedback(labels, self.anchors[labels.long()], float(score.mean()), 0.0, tau, False, None, factor)
+            return ViewFeedback(labels, self.anchors[labels.long()], float(score.mean()), 0.0, tau, False, None)
         cfg = self.cfg
         refinement = refine_labels(similarity, labels, score, tau_conf=tau, tau_acc=cfg.tau_acc, margin=cfg.margin,
                                    gate1=cfg.gate1, gate2=cfg.gate2, gate3=cfg.gate3)
         return ViewFeedback(refinement.labels, self.anchors[refinement.labels], float(score.mean()),
-                            refinement.update_rate, tau, True, refinement, factor)
+                            refinement.update_rate, tau, True, refinement)
 
     @torch.no_grad()
     def __call__(self, step: int, view: int, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor,
@@ -286,8 +280,6 @@ class GeoSemanticFeedback:
         fixed: int | str = ""
         broken: int | str = ""
         if self.instance_of_label is not None and true_ids is not None and result.refinement is not None:
-            from sadgs.semantic.truth import count_truth
-
             counts = count_truth(labels.cpu().numpy(), result.labels.cpu().numpy(), true_ids, self.instance_of_label)
             fixed, broken = counts.fixed, counts.broken
         self.rows.append((step, view, int(result.active), result.tau_conf, result.mean_consistency, result.update_rate,
