@@ -112,6 +112,7 @@ def test_whole_batch_problems_are_one_line_errors(tmp_path, capsys, content, mes
     (["--max-parallel", "2"], "--max-parallel 2: scenes run one after another without --ray"),
     (["--retries", "-1"], "--retries -1: must be 0 or more"),
     (["--cpus-per-scene", "0"], "--cpus-per-scene 0: must be at least 1"),
+    (["--cpus-per-scene", "2"], "--cpus-per-scene 2: reserves cores for Ray tasks (pass --ray"),
     (["--ray", "127.0.0.1"], "--ray 127.0.0.1: not local, auto or a cluster address HOST:PORT"),
     (["--ray", "127.0.0.1:9"], "--ray 127.0.0.1:9: nothing answers there"),
 ])

@@ -15,7 +15,6 @@ from their checkpoints. Ctrl-C stops every scene (their stages stay resumable) a
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import socket
 import sys
@@ -238,6 +237,9 @@ def run_batch(
                          "(pass --ray local to run them in parallel on this machine)")
     if cpus_per_scene < 1:
         raise SadgsError(f"--cpus-per-scene {cpus_per_scene}: must be at least 1")
+    if ray is None and cpus_per_scene != 1:
+        raise SadgsError(f"--cpus-per-scene {cpus_per_scene}: reserves cores for Ray tasks (pass --ray, or set "
+                         "`runtime: {threads: N}` in the manifest for scenes one after another)")
     manifest = load_manifest(manifest_path)
     out = Path(out)
     if out.is_file() or RunFolder(out).has_config():
