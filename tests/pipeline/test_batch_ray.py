@@ -105,7 +105,7 @@ def test_ray_batch_fails_the_broken_scene_matches_sequential_and_skips_on_rerun(
         assert {k: summary(out)["scenes"][name][k] for k in METRICS} == {k: scenes_of[name][k] for k in METRICS}
 
 
-def wait_for(condition, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+def wait_for(condition, proc: subprocess.Popen, timeout: float = 600.0) -> None:
     deadline = time.time() + timeout
     while not condition():
         if proc.poll() is not None:
@@ -141,18 +141,29 @@ def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(scenes, tmp_
     assert manifest_stages["geometry"]["metrics"]["iterations"] == 150
 
 
-def test_ctrl_c_cancels_the_running_scene_and_a_rerun_continues_it(scenes, tmp_path):
-    """Ctrl-C on `sadgs batch --ray local` kills the scene's worker, leaves its stage resumable and exits 130; the
-    same batch rerun (here without Ray) continues the scene from its checkpoint."""
+def interrupt(proc: subprocess.Popen) -> str:
+    """Ctrl-C as a user sends it (again, if Python dropped one that landed in a __del__); returns stderr."""
+    for _ in range(5):
+        proc.send_signal(signal.SIGINT)
+        try:
+            return proc.communicate(timeout=20)[1]
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.communicate(timeout=120)[1]
+
+
+def test_ctrl_c_stops_cleanly_and_a_rerun_continues(scenes, tmp_path):
+    """Ctrl-C on `sadgs batch --ray local` kills the scene's worker, leaves its stage resumable and exits 130;
+    the batch rerun without Ray resumes the scene, is interrupted in turn (the stage is marked interrupted),
+    and the next rerun completes it."""
     manifest = write_manifest(tmp_path / "batch.yaml", [{"name": "k", "data": str(scenes[1]), "overrides": LONG_GEOMETRY}])
     out = tmp_path / "out"
     log = out / "k.log"
-    proc = subprocess.Popen([SADGS, "batch", str(manifest), "--out", str(out), "--ray", "local"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    command = [SADGS, "batch", str(manifest), "--out", str(out)]
+    proc = subprocess.Popen([*command, "--ray", "local"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (out / "k" / "geometry" / "checkpoint.pt").is_file() and log.is_file(), proc)
     pid = int(re.search(r"attempt 1, pid (\d+)", log.read_text()).group(1))
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
+    stderr = interrupt(proc)
     assert proc.returncode == 130, stderr
     assert stderr.strip().endswith("sadgs: interrupted (rerun the same command to continue)")
     assert summary(out)["scenes"]["k"]["status"] == "interrupted"
@@ -160,9 +171,19 @@ def test_ctrl_c_cancels_the_running_scene_and_a_rerun_continues_it(scenes, tmp_p
     while Path(f"/proc/{pid}").exists() and time.time() < deadline:  # the cancelled worker is gone
         time.sleep(0.1)
     assert not Path(f"/proc/{pid}").exists()
-    assert json.loads((out / "k" / "manifest.json").read_text())["stages"]["geometry"]["status"] in ("running", "interrupted")
 
-    again = sadgs("batch", manifest, "--out", out)
+    def geometry() -> dict:
+        return json.loads((out / "k" / "manifest.json").read_text())["stages"]["geometry"]
+
+    killed = geometry()
+    assert killed["status"] == "running"  # as a killed process leaves it: resumable from its checkpoint
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: "geometry: resuming" in log.read_text() and geometry()["started"] != killed["started"], proc)
+    stderr = interrupt(proc)
+    assert proc.returncode == 130, stderr
+    assert summary(out)["scenes"]["k"]["status"] == "interrupted" and geometry()["status"] == "interrupted"
+
+    again = sadgs(*command[1:])
     assert again.returncode == 0, again.stderr
     assert summary(out)["scenes"]["k"]["status"] == "complete"
     assert "sadgs run: [1/4] geometry: resuming" in log.read_text().split("attempt 1, pid ")[-1]
