@@ -340,7 +340,7 @@ class BatchCommand:
     """The batch manifest (YAML; see the README's "Many scenes: sadgs batch")."""
     out: Path
     """Batch folder: one run folder per scene, their logs, the summary."""
-    ray: Optional[str] = None
+    ray: Annotated[Optional[str], tyro.conf.arg(metavar="local|auto|ADDRESS")] = None
     """Run each scene as a Ray task: `local` (start Ray on this machine), `auto` (join the cluster this machine
     belongs to) or a cluster ADDRESS (`head:6379`, `ray://head:10001`). Without it, scenes run one after another
     in this process."""
