@@ -225,21 +225,47 @@ class SemanticConfig:
 class DecodingConfig:
     """How a rendered feature becomes a relevancy (paper §Querying; LangSplat's canonical phrases)."""
 
-    temperature: float = 0.1
-    """T in softmax(φ·e/T); 0.1 equals LangSplat's scale of 10 for unit vectors."""
+    temperature: Optional[float] = 0.1
+    """T in softmax(φ·e/T); 0.1 equals LangSplat's scale of 10 for unit vectors. None: derived from the run's
+    anchors and descriptions (see the README's "Calibration"); a number overrides that."""
     canonical_phrases: Tuple[str, ...] = ("object", "things", "stuff", "texture")
     """The phrases a query is compared against: r = min over them of the pairwise softmax."""
+    relevancy: Literal["canonical", "scene"] = "canonical"
+    """`canonical`: the query against the canonical phrases only (LangSplat's rule, the published protocols');
+    `scene`: a pixel must also look more like an anchor the query names than like the anchors it matches
+    clearly worse than its best one (the README's "Scene-aware relevancy")."""
+    negative_margin: float = 0.2
+    """Scene-aware mode: an anchor is a negative when the query's cosine to it is below its best anchor's by
+    more than this many standard deviations of the cosines between the run's distinct anchors."""
 
 
 @dataclass
 class QueryConfig:
     """What a query selects from the relevancy: its 2D masks and its 3D Gaussians."""
 
-    relevancy_threshold: float = 0.5
-    """A pixel (mask) or Gaussian (export, 3D position) belongs to the query when its relevancy exceeds this."""
+    relevancy_threshold: Optional[float] = 0.5
+    """A pixel belongs to the query's mask (which the 3D extraction also uses) when its relevancy exceeds this.
+    None: derived from the run's anchors and descriptions with the temperature (the README's "Calibration")."""
     min_opacity: float = 0.05
     """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
     any render, so their features get almost no gradient and carry no evidence."""
+    image_size: int = 512
+    """Long side (pixels) at which `sadgs query` renders its views (RGB and relevancy, rendered at this size,
+    not upscaled); views larger than this keep their own size."""
+    figure_views: int = 3
+    """Views side by side in each query's figure (RGB with the mask outline, relevancy, mask)."""
+    object_views: int = 3
+    """`sadgs query` also extracts each query's object in 3D (as `sadgs export` does) and renders it alone from
+    this many of the query's views into `object.png`; 0 skips the extraction."""
+    extract_share: float = 0.5
+    """3D extraction (`sadgs export`, the viewer's export): a Gaussian belongs to the object when at least this
+    share of its blending weight over the training views falls inside the query's 2D masks (a majority)."""
+    extract_min_weight: float = 1.0
+    """3D extraction drops Gaussians whose blending weight summed over the training views is below this (one
+    fully covered pixel): never seen, their features are unconstrained."""
+    extract_neighbour_scale: float = 2.0
+    """3D extraction keeps the connected part around the best match, linking two Gaussians whose centres are
+    closer than this many times the sum of their largest standard deviations (their 2σ ellipsoids touch)."""
 
 
 @dataclass

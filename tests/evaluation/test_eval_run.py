@@ -44,6 +44,11 @@ def test_eval_scores_the_known_field_and_writes_json_and_report(semantic_run):
     numbers = json.loads((semantic_run / "report.json").read_text())
     assert numbers["semantic"]["miou"] == pytest.approx(summary["summary"]["miou"])
     assert numbers["semantic"]["loc_acc"] == 1.0
+    assert numbers["semantic"]["relevancy"] == summary["relevancy"] == "canonical"
+    per_query = numbers["semantic"]["per_query"]
+    assert set(per_query) == {"red mug", "green plant"}
+    for name, scores in summary["per_category"].items():
+        assert per_query[name] == {"miou": pytest.approx(scores["miou"]), "loc_acc": 1.0, "pairs": len(CAMERA_X)}
     manifest = json.loads((semantic_run / "manifest.json").read_text())
     assert manifest["stages"]["eval-lerf-ovs"]["status"] == "complete"
 
@@ -141,3 +146,30 @@ def test_eval_cli_exit_code_and_message(semantic_run, capsys):
     assert exit_info.value.code == 0
     assert "| lerf-ovs | 1 | 2 |" in capsys.readouterr().out
     assert "| lerf-ovs | 1 | 2 |" in (semantic_run / "report.md").read_text()  # the CLI rebuilds the run's report
+
+
+def test_scene_aware_mode_with_derived_calibration_is_recorded_in_the_report(semantic_run):
+    """The run's anchors (written here: one per square, with held-in descriptions) turn on the scene-aware mode;
+    T and the threshold are derived from them, and eval JSON and report.json say so."""
+    from sadgs.priors.anchors import Anchors, save_anchors
+    from sadgs.priors.text_encoders import get_text_encoder
+    from sadgs.config import TextEncoderConfig
+
+    encoder = get_text_encoder(TextEncoderConfig(name="minilm"))
+    kept = {1: ["red mug", "a red mug", "a red coffee cup"], 2: ["green plant", "a green plant", "a potted plant"]}
+    save_anchors(Anchors(ids=[1, 2], names=["red mug", "green plant"], vectors=encoder.encode(["red mug", "green plant"]),
+                         kept=kept, dropped={1: [], 2: []}, encoder="minilm"), semantic_run / "priors")
+    recorded = RunFolder(semantic_run).load_config()
+    cfg = dataclasses.replace(recorded, decoding=dataclasses.replace(recorded.decoding, relevancy="scene", temperature=None),
+                              query=dataclasses.replace(recorded.query, relevancy_threshold=None))
+    summary = evaluate_run(semantic_run, "lerf-ovs", semantic_run.parent / "labels", cfg=cfg, progress=False)
+    assert summary["relevancy"] == "scene" and summary["temperature_source"] == "derived"
+    calibration = summary["calibration"]
+    assert summary["temperature"] == pytest.approx(calibration["temperature"], abs=1e-5) and calibration["temperature"] > 0
+    assert calibration["positive_margin"] > calibration["negative_margin"]
+    for name, scores in summary["per_category"].items():
+        assert scores["localization_accuracy"] == 1.0 and scores["miou"] > 0.6, name
+    write_run_report(RunFolder(semantic_run))
+    numbers = json.loads((semantic_run / "report.json").read_text())
+    assert numbers["semantic"]["relevancy"] == "scene"
+    assert "scene relevancy" in (semantic_run / "report.md").read_text()

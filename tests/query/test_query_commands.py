@@ -19,6 +19,8 @@ from sadgs.runs import RunFolder, query_slug
 from sadgs.semantic.head import ProjectionHead, save_head
 
 W, H, FOCAL = 32, 24, 30.0
+SW, SH = 512, 384
+"""The query images' size: 512 px on the long side."""
 LEFT, RIGHT = np.array([-0.5, 0.0, 3.0]), np.array([0.5, 0.0, 3.0])
 
 
@@ -94,10 +96,11 @@ def _cli(capsys, *args: str) -> tuple[int, str, str]:
     return int(exit_info.value.code), out, err
 
 
-def _pixel(point: np.ndarray, shift: float = 0.0) -> tuple[int, int]:
-    """(row, col) where a world point lands in camera `shift` (OpenCV pinhole, pixel centres at +0.5)."""
+def _pixel(point: np.ndarray, shift: float = 0.0, scale: float = 1.0) -> tuple[int, int]:
+    """(row, col) where a world point lands in camera `shift` rendered `scale`× the image size (OpenCV
+    pinhole, pixel centres at +0.5)."""
     x, y, z = point + np.array([shift, 0, 0])
-    return int(FOCAL * y / z + H / 2), int(FOCAL * x / z + W / 2)
+    return int(scale * (FOCAL * y / z + H / 2)), int(scale * (FOCAL * x / z + W / 2))
 
 
 def test_query_writes_maps_and_localizes(run_dir: Path, capsys) -> None:
@@ -106,23 +109,36 @@ def test_query_writes_maps_and_localizes(run_dir: Path, capsys) -> None:
     folder = run_dir / "query" / query_slug("red apple")
     assert folder.name == "red_apple"
     assert sorted(p.name for p in folder.iterdir()) == [
-        "000_mask.png", "000_overlay.png", "000_relevancy.npy", "000_relevancy.png", "query.json"]  # the test view
+        "000_mask.png", "000_overlay.png", "000_relevancy.npy", "000_relevancy.png", "figure.png", "object.png",
+        "query.json"]  # the test view, and the object in 3D rendered alone
     rel = np.load(folder / "000_relevancy.npy")
-    assert rel.shape == (H, W) and rel.dtype == np.float32
-    left, right = _pixel(LEFT), _pixel(RIGHT)
+    # rendered with 512 px on the long side (the camera's intrinsics scaled), not upscaled
+    assert rel.shape == (SH, SW) and rel.dtype == np.float32
+    left, right = _pixel(LEFT, scale=SW / W), _pixel(RIGHT, scale=SW / W)
     assert rel[left] > 0.9 and rel[left] > rel[right] + 0.3
     mask = np.asarray(Image.open(folder / "000_mask.png"))
     assert mask[left] == 255 and mask[right] == 0
     summary = json.loads((folder / "query.json").read_text())
-    x, y = summary["views"]["000.png"]["peak_pixel_xy"]
+    view = summary["views"]["000.png"]
+    x, y = view["best_pixel_xy"]
     # normalised features make r flat over the whole footprint, so the peak is somewhere on the left blob
-    assert abs(x - left[1]) <= 5 and abs(y - left[0]) <= 5 and mask[y, x] == 255
+    assert abs(x - left[1]) <= 5 * SW / W and abs(y - left[0]) <= 5 * SW / W and mask[y, x] == 255
+    assert view["mask_area_px"] == int((mask == 255).sum()) > 0 and view["size_wh"] == [SW, SH]
+    assert summary["relevancy"] == "canonical" and summary["temperature_source"] == "given"
     # 3D: the most relevant Gaussian is in the left cluster, not among the transparent ones at x = 4
     assert np.linalg.norm(np.array(summary["gaussian"]["position"]) - LEFT) < 0.2
     assert summary["gaussian"]["selected"] == 20 and summary["encoder"] == "minilm"
     assert "most relevant pixel" in out and "3D: most relevant Gaussian" in out
     with Image.open(folder / "000_overlay.png") as img:
-        assert img.size == (W, H) and img.mode == "RGB"
+        assert img.size == (SW, SH) and img.mode == "RGB"
+        pixels = np.asarray(img)
+    outline = np.all(pixels == (255, 220, 0), axis=-1)
+    assert outline.any() and (mask[outline] == 255).all()  # the outline is drawn on the mask's boundary
+    assert (pixels[y, x] == 255).all()  # the best pixel is marked
+    with Image.open(folder / "figure.png") as img:
+        assert img.size[0] >= 3 * 512  # three panels, each at least as wide as the render
+    # the default two training views see a few of the cluster's Gaussians for less than a pixel (see the export test)
+    assert 0 < summary["object"]["gaussians"] <= 20 and summary["object"]["figure"] == "object.png"
 
 
 def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> None:
@@ -131,20 +147,42 @@ def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> 
     folder = run_dir / "query" / "wooden_chair"
     rel = np.load(folder / "002_relevancy.npy")
     assert (folder / "001_relevancy.npy").exists() and not (folder / "000_relevancy.npy").exists()
-    assert rel[_pixel(RIGHT, -0.04)] > 0.9
+    assert rel[_pixel(RIGHT, -0.04, SW / W)] > 0.9
 
+    # the two training views are 32×24: a Gaussian here puts 0.6 to 11 pixels' worth of blending weight into
+    # them, so below the default of one pixel some of the cluster counts as never seen
     out_ply = tmp_path / "apple.ply"
     code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "--out", out_ply, "--runtime.device", "cpu")
     assert code == 0, err
+    rarely_seen = load_ply(out_ply)
+    assert 0 < len(rarely_seen) < 20
+    np.testing.assert_allclose(rarely_seen.means.numpy(), rarely_seen.means.numpy().clip(LEFT - 0.15, LEFT + 0.15))
+    code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "--out", out_ply, "--runtime.device", "cpu",
+                          "--query.extract-min-weight", "0.1")
+    assert code == 0, err
     exported = load_ply(out_ply)
-    assert len(exported) == 20 and exported.features is None
+    assert len(exported) == 20 and exported.features is None  # the whole left cluster, nothing of the right one
     np.testing.assert_allclose(exported.means.mean(0).numpy(), LEFT, atol=0.05)
     assert "wrote 20 of 45 Gaussians" in out
 
     both = tmp_path / "both.ply"
-    code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "wooden chair", "--out", both)
+    code, out, err = _cli(capsys, "export", run_dir, "--queries", "red apple", "wooden chair", "--out", both,
+                          "--query.extract-min-weight", "0.1")
     assert code == 0, err
     assert len(load_ply(both)) == 40 and "wrote 40 of 45 Gaussians" in out  # the union of the two selections
+
+
+def test_export_keeps_the_connected_part_around_the_best_match() -> None:
+    from sadgs.query.extract import connected_part
+
+    rng = np.random.default_rng(0)
+    blob = rng.normal(scale=0.02, size=(30, 3))
+    floaters = np.array([[0.5, 0.0, 0.0], [0.52, 0.0, 0.0], [-0.6, 0.2, 0.0]])
+    points = np.concatenate([blob, floaters])
+    kept = connected_part(points, np.full(len(points), 0.02), seed=0, scale=2.0)
+    assert kept[:30].all() and not kept[30:].any()
+    # a seed among the floaters keeps its own touching pair only
+    assert np.flatnonzero(connected_part(points, np.full(len(points), 0.02), seed=30, scale=2.0)).tolist() == [30, 31]
 
 
 @pytest.mark.parametrize(
@@ -161,7 +199,9 @@ def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> 
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--decoding.canonical-phrases"),
          "--decoding.canonical-phrases is empty"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.relevancy-threshold", "1.0"),
-         "no Gaussian has relevancy above 1.0"),
+         "no Gaussian puts 0.5 of its blending weight inside the masks of 'red apple' (relevancy > 1.000)"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-share", "0"),
+         "--query.extract-share 0.0 must be in (0, 1]"),
     ],
 )
 def test_bad_input(run_dir: Path, tmp_path: Path, capsys, args, message: str) -> None:

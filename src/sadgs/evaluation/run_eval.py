@@ -29,6 +29,7 @@ from sadgs.config import (
     RuntimeConfig,
     SweepConfig,
 )
+from sadgs.query.cameras import camera_at_size
 
 if TYPE_CHECKING:
     import torch
@@ -46,16 +47,6 @@ if TYPE_CHECKING:
 def eval_stage_name(protocol: str) -> str:
     """The manifest entry of one protocol's evaluation (several protocols can score the same run)."""
     return f"eval-{protocol}"
-
-
-def camera_at_size(camera: "Camera", height: int, width: int) -> "Camera":
-    """The camera rendered at another resolution: K scaled per axis (pixel centres stay at +0.5)."""
-    if (camera.height, camera.width) == (height, width):
-        return camera
-    K = camera.K.astype(np.float64).copy()
-    K[0] *= width / camera.width
-    K[1] *= height / camera.height
-    return dataclasses.replace(camera, K=K, width=int(width), height=int(height))
 
 
 def frames_to_cameras(
@@ -100,13 +91,11 @@ class RenderedLabels:
     """(H, W, d) per frame at the label resolution."""
     categories: list[str]
     query_embeddings: np.ndarray
-    canonical_embeddings: np.ndarray
 
     def decode(self, field_: "SemanticField", temperature: float) -> dict[str, np.ndarray]:
-        """Frame name → (Q, H, W) float32 relevancy of every category at temperature T."""
-        from sadgs.query.relevancy import FoldedQuery
-
-        folded = FoldedQuery(field_.head, self.query_embeddings, self.canonical_embeddings, temperature)
+        """Frame name → (Q, H, W) float32 relevancy of every category at temperature T, with the field's
+        relevancy mode."""
+        folded = field_.fold(self.query_embeddings, temperature)
         return {f.name: folded(feats).cpu().numpy().astype(np.float32) for f, feats in zip(self.frames, self.features)}
 
     def maps_for(self, maps: dict[str, np.ndarray]):
@@ -122,14 +111,11 @@ def render_label_frames(
     categories: list[str] = []
     for frame, _ in pairs:
         categories += [c for c in frame.categories if c not in categories]
-    embeddings = field_.encoder.encode(categories + list(field_.cfg.decoding.canonical_phrases))
+    embeddings = field_.encoder.encode(categories)
     features = []
     for frame, camera in tqdm(pairs, desc="eval: render features", unit="frame", disable=not progress):
         features.append(field_.render_features(camera_at_size(camera, frame.height, frame.width)))
-    return RenderedLabels(
-        [f for f, _ in pairs], [c for _, c in pairs], features, categories,
-        embeddings[: len(categories)], embeddings[len(categories) :],
-    )
+    return RenderedLabels([f for f, _ in pairs], [c for _, c in pairs], features, categories, embeddings)
 
 
 def sweep_grid(
@@ -197,11 +183,11 @@ def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
     plt.close(fig)
 
 
-def result_markdown(result: "ProtocolResult", frames: FrameSelection, temperature: float) -> str:
+def result_markdown(result: "ProtocolResult", frames: FrameSelection, temperature: float, relevancy: str = "canonical") -> str:
     from sadgs.evaluation.report import category_table, summary_table
 
     return (
-        f"### {result.protocol} ({frames} labelled frames, T = {temperature:g})\n\n"
+        f"### {result.protocol} ({frames} labelled frames, T = {temperature:.3g}, {relevancy} relevancy)\n\n"
         + summary_table([result]) + "\n" + category_table(result)
     )
 
@@ -238,8 +224,8 @@ def evaluate_run(
             raise input_error(run_dir, "run folder not found")
         cfg = RunFolder(run_dir).load_config()
     runtime = runtime or start_runtime(cfg.runtime)
-    temperature = cfg.decoding.temperature
     field_ = SemanticField.open(Path(run_dir), cfg, runtime)
+    temperature = field_.temperature
     size = (field_.cameras[0].height, field_.cameras[0].width)
     label_frames = read_protocol_labels(protocol, labels, size if protocol.labels != "lerf" else None)
     pairs = frames_to_cameras(label_frames, field_.cameras, frames, labels)
@@ -250,7 +236,7 @@ def evaluate_run(
         maps_for = rendered.maps_for(rendered.decode(field_, temperature))
         result = score_frames(protocol, rendered.frames, maps_for, progress=progress)
         summary = {"protocol": protocol.name, "description": protocol.summary, "labels": labels.resolve(),
-                   "frames_selection": frames, "temperature": temperature,
+                   "frames_selection": frames, **field_.decoding_summary(),
                    "canonical_phrases": list(cfg.decoding.canonical_phrases), "encoder": field_.encoder.name,
                    **result.to_dict()}
         if sweep is not None:
@@ -258,10 +244,10 @@ def evaluate_run(
             write_json(record.output(out_dir / f"{protocol.name}_sweep.json"), grid)
             plot_sweep(record.output(out_dir / f"{protocol.name}_sweep.png"), grid)
             summary["sweep"] = grid
-        write_text(record.output(out_dir / f"{protocol.name}.md"), result_markdown(result, frames, temperature))
+        write_text(record.output(out_dir / f"{protocol.name}.md"), result_markdown(result, frames, temperature, cfg.decoding.relevancy))
         write_json(record.output(out_dir / f"{protocol.name}.json"), summary)
         record.metrics.update({k: v for k, v in result.summary().items() if k != "protocol"}, labels=str(labels.resolve()),
-                              frames_selection=frames, temperature=temperature)
+                              frames_selection=frames, temperature=temperature, relevancy=cfg.decoding.relevancy)
     return summary
 
 

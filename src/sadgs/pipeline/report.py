@@ -1,5 +1,7 @@
 """A run's report: `RUN/report.md` (stages, numbers, figures, evaluation tables, query overlays) and
-`RUN/report.json` (`{"stages": {name: seconds}, "geometry": {"psnr", ...}, "semantic": {"miou", "loc_acc", ...}}`).
+`RUN/report.json` (`{"stages": {name: seconds}, "geometry": {"psnr", ...}, "semantic": {"miou", "loc_acc",
+"relevancy", "per_query": {query: {"miou", "loc_acc", "pairs"}}, ...}}`; `relevancy` is the mode the scored
+protocol decoded with, `canonical` or `scene`, and `pairs` the labelled frames a query is scored on).
 
 The report is rebuilt from what the run folder holds (manifest, each stage's metrics.json, `eval/*.md`,
 `query/*/query.json`), so any command that adds to a run can refresh it and nothing is lost.
@@ -53,9 +55,13 @@ def report_numbers(run: RunFolder) -> dict[str, Any]:
               if entry.get("status") == "complete"}
     geometry = _metrics(run, "geometry")
     semantic = _metrics(run, "semantic")
-    evals = {p.stem: read_json(p)["summary"] for p in sorted((run.root / "eval").glob("*.json"))
-             if not p.stem.endswith("_sweep")} if (run.root / "eval").is_dir() else {}
-    main = evals.get(MAIN_PROTOCOL) or next(iter(evals.values()), {})
+    scored = {p.stem: read_json(p) for p in sorted((run.root / "eval").glob("*.json"))
+              if not p.stem.endswith("_sweep")} if (run.root / "eval").is_dir() else {}
+    evals = {name: result["summary"] for name, result in scored.items()}
+    main_result = scored.get(MAIN_PROTOCOL) or next(iter(scored.values()), {})
+    main = main_result.get("summary", {})
+    per_query = {q: {"miou": v.get("miou"), "loc_acc": v.get("localization_accuracy"), "pairs": v.get("pairs")}
+                 for q, v in main_result.get("per_category", {}).items()}
     before, after = label_error(semantic.get("gsfl_truth"))
     return {
         "stages": stages,
@@ -84,9 +90,20 @@ def _query_section(run: RunFolder) -> list[str]:
         summary = read_json(folder / "query.json")
         overlays = sorted(folder.glob("*_overlay.png"))[:OVERLAYS_PER_QUERY]
         g = summary.get("gaussian", {})
-        lines += [f"**\"{summary['query']}\"**: {g.get('selected', '?')} of {g.get('total', '?')} Gaussians above "
-                  f"relevancy {summary.get('relevancy_threshold')}; most relevant Gaussian r = {g.get('relevancy', '?')}", ""]
+        mode = summary.get("relevancy", "canonical")
+        lines += [f"**\"{summary['query']}\"** ({mode} relevancy, T = {_fmt(summary.get('temperature'), 3)}): "
+                  f"{g.get('selected', '?')} of {g.get('total', '?')} Gaussians above relevancy "
+                  f"{_fmt(summary.get('relevancy_threshold'), 3)}; most relevant Gaussian r = {g.get('relevancy', '?')}", ""]
+        figure = folder / "figure.png"
+        if figure.is_file():
+            lines += [f'<img src="{figure.relative_to(run.root).as_posix()}" width="100%" alt="{summary["query"]}: '
+                      'RGB with mask outline, relevancy, mask">', ""]
         lines += [" ".join(f"![{summary['query']} {p.stem}]({p.relative_to(run.root).as_posix()})" for p in overlays), ""]
+        alone = folder / "object.png"
+        if alone.is_file():
+            found = summary.get("object", {})
+            lines += [f"The object in 3D ({found.get('gaussians', '?')} Gaussians, what `sadgs export` writes), rendered alone:", "",
+                      f'<img src="{alone.relative_to(run.root).as_posix()}" width="100%" alt="{summary["query"]} in 3D">', ""]
     return (["## Queries", ""] + lines) if lines else []
 
 

@@ -19,7 +19,9 @@ import torch
 from sadgs.config import PipelineConfig, TextEncoderConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.gaussians.model import Gaussians
+from sadgs.priors.anchors import Anchors, load_anchors
 from sadgs.priors.text_encoders import TextEncoder, get_text_encoder
+from sadgs.query.calibration import Calibration, derive_calibration, named_anchors
 from sadgs.query.relevancy import FoldedQuery, QueryIndependent
 from sadgs.runs import RunFolder, text_cache_dir
 from sadgs.runtime import Runtime
@@ -110,23 +112,93 @@ class SemanticField:
         return [by_name[n] for n in names]
 
     def folded(self, queries: Sequence[str]) -> FoldedQuery:
-        """The fast-path decoder for these query texts against the configured canonical phrases."""
+        """The fast-path decoder for these query texts with the configured relevancy mode and temperature."""
         if not queries:
             raise SadgsError("no query: give a text such as \"red apple\"")
         texts = [check_query(q) for q in queries]
+        return self.fold(self.encoder.encode(texts))
+
+    def _check_decoding(self) -> None:
         decoding = self.cfg.decoding
         if not decoding.canonical_phrases:
             raise SadgsError("--decoding.canonical-phrases is empty (the paper uses: object things stuff texture)")
-        if not decoding.temperature > 0:
+        if decoding.temperature is not None and not decoding.temperature > 0:
             raise SadgsError(f"--decoding.temperature {decoding.temperature}: must be > 0 (the paper's default is 0.1)")
-        embeddings = self.encoder.encode(texts + list(decoding.canonical_phrases))
-        return FoldedQuery(self.head, embeddings[: len(texts)], embeddings[len(texts) :], decoding.temperature)
+        if not decoding.negative_margin >= 0:
+            raise SadgsError(f"--decoding.negative-margin {decoding.negative_margin}: must be >= 0")
+        threshold = self.cfg.query.relevancy_threshold
+        if threshold is not None and not 0 <= threshold <= 1:
+            raise SadgsError(f"--query.relevancy-threshold {threshold}: must be in [0, 1]")
+
+    @functools.cached_property
+    def canonical_embeddings(self) -> np.ndarray:
+        self._check_decoding()
+        return self.encoder.encode(list(self.cfg.decoding.canonical_phrases))
+
+    @functools.cached_property
+    def anchors(self) -> Anchors:
+        """The run's anchors (priors/anchors.*): the scene-aware mode's negatives and the calibration."""
+        return load_anchors(self.run.root / "priors")
+
+    @functools.cached_property
+    def calibration(self) -> Optional[Calibration]:
+        """T and the mask threshold derived from the run (None when both are given)."""
+        self._check_decoding()
+        if self.cfg.decoding.temperature is not None and self.cfg.query.relevancy_threshold is not None:
+            return None
+        anchors = self.anchors
+        texts = sorted({t for track in anchors.ids for t in anchors.kept.get(track, [])})
+        describes = [{k for k, track in enumerate(anchors.ids) if text in anchors.kept.get(track, [])} for text in texts]
+        return derive_calibration(anchors.vectors, self.encoder.encode(texts) if texts else np.zeros((0, anchors.dim)),
+                                  describes, self.canonical_embeddings, self.cfg.decoding.relevancy,
+                                  self.cfg.decoding.negative_margin)
+
+    @property
+    def temperature(self) -> float:
+        """The configured T, or the derived one when it is None."""
+        given = self.cfg.decoding.temperature
+        return float(given) if given is not None else self.calibration.temperature
+
+    @property
+    def threshold(self) -> float:
+        """The configured mask threshold, or the derived one when it is None."""
+        given = self.cfg.query.relevancy_threshold
+        return float(given) if given is not None else self.calibration.threshold
+
+    def decoding_summary(self) -> dict:
+        """What decoded the relevancy, for query.json, the eval JSON and report.json."""
+        out = {"relevancy": self.cfg.decoding.relevancy, "temperature": round(self.temperature, 5),
+               "relevancy_threshold": round(self.threshold, 5),
+               "temperature_source": "derived" if self.cfg.decoding.temperature is None else "given",
+               "threshold_source": "derived" if self.cfg.query.relevancy_threshold is None else "given"}
+        if self.calibration is not None:
+            out["calibration"] = self.calibration.to_dict()
+        return out
+
+    def named(self, query_embeddings: np.ndarray) -> Optional[np.ndarray]:
+        """(Q, K) the anchors each query names in the scene-aware mode; None in the canonical mode."""
+        if self.cfg.decoding.relevancy == "canonical":
+            return None
+        vectors = self.anchors.vectors
+        if vectors.shape[1] != self.canonical_embeddings.shape[1]:
+            raise input_error(self.run.root / "priors" / "anchors.json",
+                              f"anchors are {vectors.shape[1]}-d but {self.encoder.name} gives "
+                              f"{self.canonical_embeddings.shape[1]}-d", "rerun `sadgs priors` with this encoder")
+        return named_anchors(query_embeddings, vectors, "scene", self.cfg.decoding.negative_margin)
+
+    def fold(self, query_embeddings: np.ndarray, temperature: Optional[float] = None) -> FoldedQuery:
+        """The fast-path decoder of unit query embeddings (Q, D); T defaults to `self.temperature`."""
+        self._check_decoding()
+        named = self.named(np.atleast_2d(query_embeddings))
+        return FoldedQuery(self.head, query_embeddings, self.canonical_embeddings,
+                           self.temperature if temperature is None else temperature,
+                           anchors=None if named is None else self.anchors.vectors, named=named)
 
     @torch.no_grad()
     def render_features(self, camera: Camera) -> torch.Tensor:
         """(H, W, d) rendered semantic features of one view (zero where nothing was rendered).
 
-        A scene camera rendered at another size (`evaluation.run_eval.camera_at_size`, e.g. at the label
+        A scene camera rendered at another size (`query.cameras.camera_at_size`, e.g. at the label
         resolution) keeps the training resolution's low-pass (see `render_gaussians`'s pixel_scale)."""
         from sadgs.render import render_gaussians
 
@@ -134,6 +206,17 @@ class SemanticField:
         scale = math.sqrt(camera.width * camera.height / (trained.width * trained.height))
         return render_gaussians(self.gaussians, [camera], channels="features", backend=self.runtime.backend,
                                 pixel_scale=scale).colors[0]
+
+    @torch.no_grad()
+    def render_rgb(self, camera: Camera) -> np.ndarray:
+        """(H, W, 3) float RGB in [0, 1] of the trained Gaussians in one camera, at its size (see `render_features`)."""
+        from sadgs.render import render_gaussians
+
+        trained = next((c for c in self.cameras if c.name == camera.name), camera)
+        scale = math.sqrt(camera.width * camera.height / (trained.width * trained.height))
+        rgb = render_gaussians(self.gaussians, [camera], channels="rgb", backend=self.runtime.backend,
+                               pixel_scale=scale).colors[0]
+        return rgb.clamp(0.0, 1.0).cpu().numpy()
 
     def relevancy_maps(self, camera: Camera, folded: FoldedQuery) -> torch.Tensor:
         """(Q, H, W) relevancy of each folded query in one view."""

@@ -7,13 +7,19 @@ and sigmoid is increasing, so r = sigmoid((f·q − max_i f·c_i)/T): no exponen
 Fast path. With φ(F) = W2 h + b2 and h = ReLU(W1 F + b1), relevancy only needs the five dot products
 φ·e = h·(W2ᵀe) + b2·e and the norm ‖φ‖² = hᵀ(W2ᵀW2)h + 2(W2ᵀb2)·h + ‖b2‖². Folding W2 into the five
 vectors and the norm into a 128×128 quadratic form replaces the 128→D layer (D = 512 for CLIP) per pixel.
+
+Scene-aware relevancy (`--decoding.relevancy scene`). Each query splits the run's anchors into those it
+names and its negatives (`scene_negatives`, from text similarities alone); a pixel must beat the canonical
+phrases on the query and look more like a named object than like any other:
+r = sigmoid(min(f·q − max_i f·c_i, max_{k named} f·a_k − max_{k negative} f·a_k)/T). With no negative it
+is LangSplat's rule; with no named anchor (a query like no object of the scene) r = 0 everywhere.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from typing import Union
+from typing import Optional, Union
 
 import numpy as np
 import torch
@@ -36,6 +42,57 @@ def _as_tensor(x: ArrayLike, like: torch.Tensor | None = None) -> torch.Tensor:
 def _margin_to_relevancy(query_dot: torch.Tensor, canonical_dots: torch.Tensor, scale: torch.Tensor | float) -> torch.Tensor:
     """sigmoid((f·q − max_i f·c_i)/T), the stable form of the min over pairwise softmaxes."""
     return torch.sigmoid((query_dot - canonical_dots.max(dim=-1).values) * scale)
+
+
+def _scene_margin_relevancy(q_dots: torch.Tensor, contrast_dots: torch.Tensor, n_canonical: int,
+                            named: Optional[torch.Tensor], scale: torch.Tensor) -> torch.Tensor:
+    """(Q, n) relevancy from the query dots (n, Q) and the contrast dots (n, C + K) = [canonical | anchors].
+
+    Without `named` (canonical mode) this is LangSplat's rule. With `named` (Q, K), the anchors each query
+    names, the margin is also capped by the pixel's margin of its nearest named anchor over its nearest
+    other one: min(f·q − max_i f·c_i, max_{k named} f·a_k − max_{k not named} f·a_k)."""
+    canonical = _margin_to_relevancy(q_dots, contrast_dots[:, None, :n_canonical], scale[:, None]).T
+    if named is None:
+        return canonical
+    anchors = contrast_dots[:, None, n_canonical:]  # (n, 1, K)
+    nearest_named = anchors.masked_fill(~named[None], float("-inf")).max(dim=-1).values  # (n, Q)
+    nearest_other = anchors.masked_fill(named[None], float("-inf")).max(dim=-1).values
+    objects = torch.sigmoid((nearest_named - nearest_other) * scale[:, None]).T
+    return torch.minimum(canonical, objects)
+
+
+def similarity_spread(anchors: np.ndarray) -> float:
+    """The encoder's similarity spread between the scene's objects: the standard deviation of the cosines
+    between distinct anchors (0 with fewer than two anchors)."""
+    anchors = np.asarray(anchors, np.float64)
+    if len(anchors) < 2:
+        return 0.0
+    cos = anchors @ anchors.T
+    return float(cos[~np.eye(len(anchors), dtype=bool)].std())
+
+
+def scene_negatives(queries: np.ndarray, anchors: np.ndarray, margin_scale: float) -> np.ndarray:
+    """(Q, K) bool: which anchors each query does not name in the scene-aware mode (its negatives).
+
+    With s_k = q·a_k (unit text embeddings), s* = max_k s_k, μ and σ the mean and standard deviation of the
+    cosines between distinct anchors: when s* ≤ μ + σ the query is no more like any object of the scene
+    than two different objects are like each other, so it names none of them and every anchor is a
+    negative (it lights nothing that the field calls an object); otherwise the negatives are the anchors
+    with s_k < s* − margin_scale·σ, those it matches clearly worse than its best one.
+    """
+    queries = np.atleast_2d(np.asarray(queries, np.float64))
+    anchors = np.asarray(anchors, np.float64)
+    if len(anchors) == 0:
+        return np.zeros((len(queries), 0), dtype=bool)
+    sims = queries @ anchors.T
+    best = sims.max(axis=1, keepdims=True)
+    if len(anchors) < 2:
+        return np.zeros(sims.shape, dtype=bool)
+    cos = anchors @ anchors.T
+    off = cos[~np.eye(len(anchors), dtype=bool)]
+    spread = float(off.std())
+    names_none = best <= off.mean() + spread
+    return (sims < best - margin_scale * spread) | names_none
 
 
 def relevancy(features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> ArrayLike:
@@ -66,12 +123,13 @@ def relevancy_full(head: ProjectionHead, features: ArrayLike, query: ArrayLike, 
 
 @dataclass(frozen=True)
 class QueryIndependent:
-    """Per feature row: 1/‖φ(f)‖ and the dots of φ(f) with the canonical phrases (before normalisation)."""
+    """Per feature row: 1/‖φ(f)‖ and the dots of φ(f) with the contrast vectors (before normalisation): the
+    canonical phrases, then in the scene-aware mode the anchors."""
 
     inverse_norm: torch.Tensor
     canonical_dots: torch.Tensor
     canonical: torch.Tensor
-    """The canonical phrases' embeddings these dots were made with (another set needs new dots)."""
+    """The contrast vectors these dots were made with (another set needs new dots)."""
 
     def serves(self, folded: "FoldedQuery") -> bool:
         return self.canonical.shape == folded.canonical.shape and torch.equal(self.canonical, folded.canonical)
@@ -82,13 +140,22 @@ class FoldedQuery:
 
     `queries` may be one embedding (D,) or several (Q, D); calling the object on features (..., d) returns
     relevancy (...) for one query or (Q, ...) for several, sharing h and the norm between queries.
+    With `anchors` (K, D) and `named` (Q, K) bool, the scene-aware rule of the module docstring; the
+    anchors' dots are query-independent like the canonical phrases'.
     """
 
-    def __init__(self, head: ProjectionHead, queries: ArrayLike, canonical: ArrayLike, temperature: float) -> None:
+    def __init__(self, head: ProjectionHead, queries: ArrayLike, canonical: ArrayLike, temperature: float,
+                 anchors: Optional[ArrayLike] = None, named: Optional[ArrayLike] = None) -> None:
         param = next(head.parameters())
         q = _as_tensor(queries, param)
         self.single = q.ndim == 1
         q = q.reshape(-1, q.shape[-1])
+        self.n_canonical = int(_as_tensor(canonical).shape[0])
+        self.named = None
+        if anchors is not None:
+            a = _as_tensor(anchors, param).reshape(-1, q.shape[-1])
+            self.named = torch.as_tensor(np.asarray(named), dtype=torch.bool, device=param.device).reshape(q.shape[0], a.shape[0])
+            canonical = torch.cat([_as_tensor(canonical, param), a])
         c = _as_tensor(canonical, param)
         if q.shape[-1] != head.out_dim or c.shape[-1] != head.out_dim:
             raise ValueError(f"text embeddings are {q.shape[-1]}-d but the head projects to {head.out_dim}-d")
@@ -111,7 +178,7 @@ class FoldedQuery:
         dots = torch.addmm(self.offsets, h, self.folded)  # (n, Q + C)
         scale = self._inverse_norm(h) / self.temperature  # normalising f divides every dot by ‖φ‖
         q_dots, c_dots = dots[:, : self.n_queries], dots[:, self.n_queries :]
-        return _margin_to_relevancy(q_dots, c_dots[:, None, :], scale[:, None]).T  # (Q, n)
+        return _scene_margin_relevancy(q_dots, c_dots, self.n_canonical, self.named, scale)  # (Q, n)
 
     def _inverse_norm(self, h: torch.Tensor) -> torch.Tensor:
         norm2 = ((h @ self.gram) * h).sum(-1) + h @ self.linear + self.constant
@@ -137,7 +204,7 @@ class FoldedQuery:
             h = self.head.hidden(features[i : i + CHUNK])
             q_dots = torch.addmm(self.offsets[: self.n_queries], h, self.folded[:, : self.n_queries])
             scale = known.inverse_norm[i : i + CHUNK] / self.temperature
-            out.append(_margin_to_relevancy(q_dots, known.canonical_dots[i : i + CHUNK, None, :], scale[:, None]).T)
+            out.append(_scene_margin_relevancy(q_dots, known.canonical_dots[i : i + CHUNK], self.n_canonical, self.named, scale))
         return torch.cat(out, dim=1)
 
     def __call__(self, features: ArrayLike) -> torch.Tensor:

@@ -1,0 +1,108 @@
+"""The Gaussians that make up a queried object: `sadgs export` and the viewer's "export selection".
+
+A Gaussian's own feature is only constrained through the renders it contributes to, so floaters and
+rarely seen Gaussians carry features that can pass any threshold. The selection therefore goes through the
+2D masks instead: over the training views, each Gaussian's blending weights (α_i T_i per pixel, what it
+contributes to the rendered image) are summed inside the query's mask and over the whole view. Rendering
+a constant per-Gaussian value x_i = 1 and backpropagating the mask gives exactly Σ_pixels mask · α_i T_i as
+∂/∂x_i, so one render and one backward pass per view give both sums.
+
+Selected: Gaussians at least `min_opacity` opaque, seen (total weight ≥ `extract_min_weight`), with at
+least `extract_share` of their weight inside the masks; of those, the connected part (two Gaussians touch
+when their centres are closer than `extract_neighbour_scale` × the sum of their largest standard
+deviations) that holds the best match, the candidate with the most weight inside the masks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from sadgs.errors import SadgsError
+from sadgs.query.field import SemanticField
+from sadgs.query.relevancy import FoldedQuery, segment
+
+
+@dataclass
+class Extraction:
+    selected: np.ndarray
+    """(N,) bool: the object's Gaussians."""
+    inside: np.ndarray
+    """(N,) summed blending weight inside the query's masks over the training views."""
+    seen: np.ndarray
+    """(N,) summed blending weight over the whole training views."""
+    candidates: int
+    """Gaussians that passed the share test, before keeping the connected part."""
+    best: int
+    """Index of the best match (the component's seed); −1 when nothing passed."""
+
+
+def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, seen): per Gaussian, the blending weight it puts inside the query's mask and over the view,
+    summed over the training views (all views when the scene has no split)."""
+    from sadgs.render import render_gaussians
+
+    cameras = [c for c in field.cameras if c.split == "train"] or list(field.cameras)
+    gaussians = field.gaussians
+    n = len(gaussians)
+    inside = torch.zeros(n, dtype=torch.float64)
+    seen = torch.zeros(n, dtype=torch.float64)
+    for camera in cameras:
+        mask = segment(field.relevancy_maps(camera, folded)[0], threshold).to(gaussians.means.dtype)
+        ones = torch.ones(n, 2, dtype=gaussians.means.dtype, device=gaussians.means.device, requires_grad=True)
+        probe = dataclasses.replace(gaussians, features=ones)
+        with torch.enable_grad():
+            image = render_gaussians(probe, [camera], channels="features", backend=field.runtime.backend,
+                                     background=0.0).colors[0]  # (H, W, 2)
+            ((image[..., 0] * mask).sum() + image[..., 1].sum()).backward()
+        grad = ones.grad.detach().double().cpu()
+        inside += grad[:, 0]
+        seen += grad[:, 1]
+    return inside.numpy(), seen.numpy()
+
+
+def connected_part(points: np.ndarray, sigmas: np.ndarray, seed: int, scale: float) -> np.ndarray:
+    """(len(points),) bool: the points linked to `seed` through pairs whose centres are closer than `scale` ×
+    the sum of their largest standard deviations (σ above the 95th percentile counts as that percentile, so
+    that a few huge Gaussians do not link everything)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        return np.ones(len(points), dtype=bool)
+    sigmas = np.minimum(sigmas, np.percentile(sigmas, 95))
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(2.0 * scale * float(sigmas.max()), output_type="ndarray")
+    if len(pairs):
+        distance = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+        pairs = pairs[distance < scale * (sigmas[pairs[:, 0]] + sigmas[pairs[:, 1]])]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    _, labels = connected_components(graph, directed=False)
+    return labels == labels[seed]
+
+
+def extract_object(field: SemanticField, folded: FoldedQuery, threshold: Optional[float] = None) -> Extraction:
+    """The object's Gaussians for one folded query (see the module docstring), with the masks r > `threshold`
+    (default: the field's mask threshold; the viewer passes its slider's)."""
+    cfg = field.cfg.query
+    if not 0.0 < cfg.extract_share <= 1.0 or cfg.extract_min_weight < 0 or cfg.extract_neighbour_scale <= 0:
+        raise SadgsError(f"--query.extract-share {cfg.extract_share} must be in (0, 1], --query.extract-min-weight "
+                         f"{cfg.extract_min_weight} >= 0 and --query.extract-neighbour-scale {cfg.extract_neighbour_scale} > 0")
+    inside, seen = mask_weights(field, folded, field.threshold if threshold is None else threshold)
+    opaque = (field.gaussians.opacities >= cfg.min_opacity).cpu().numpy()
+    share = inside / np.maximum(seen, 1e-12)
+    passed = opaque & (seen >= max(cfg.extract_min_weight, 1e-12)) & (share >= cfg.extract_share)
+    selected = np.zeros(len(share), dtype=bool)
+    if not passed.any():
+        return Extraction(selected, inside, seen, 0, -1)
+    index = np.flatnonzero(passed)
+    best_local = int(np.argmax(inside[index]))
+    sigmas = field.gaussians.log_scales.detach().exp().max(dim=1).values.cpu().numpy()
+    part = connected_part(field.means()[index], sigmas[index], best_local, cfg.extract_neighbour_scale)
+    selected[index[part]] = True
+    return Extraction(selected, inside, seen, int(passed.sum()), int(index[best_local]))
