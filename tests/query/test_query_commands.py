@@ -202,6 +202,12 @@ def test_export_keeps_the_connected_part_around_the_best_match() -> None:
          "no Gaussian puts 0.5 of its blending weight inside the masks of 'red apple' (relevancy > 1.000)"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-share", "0"),
          "--query.extract-share 0.0 must be in (0, 1]"),
+        (("query", "{run}", "--queries", "red apple", "--decoding.relevancy", "scene"),
+         "anchors.json: not found: the scene-aware relevancy and the derived calibration need the run's anchors"),
+        (("query", "{run}", "--queries", "red apple", "--decoding.temperature", "None"), "run `sadgs priors` first"),
+        (("query", "{run}", "--queries", "red apple", "--decoding.negative-margin", "-1", "--decoding.relevancy", "scene"),
+         "--decoding.negative-margin -1.0: must be >= 0"),
+        (("query", "{run}", "--queries", "red apple", "--query.image-size", "4"), "--query.image-size 4"),
     ],
 )
 def test_bad_input(run_dir: Path, tmp_path: Path, capsys, args, message: str) -> None:

@@ -138,6 +138,11 @@ class SemanticField:
     @functools.cached_property
     def anchors(self) -> Anchors:
         """The run's anchors (priors/anchors.*): the scene-aware mode's negatives and the calibration."""
+        path = self.run.root / "priors" / "anchors.json"
+        if not path.is_file():
+            raise input_error(path, "not found: the scene-aware relevancy and the derived calibration need the run's "
+                              "anchors", "run `sadgs priors` first, or give --decoding.relevancy canonical with "
+                              "--decoding.temperature and --query.relevancy-threshold")
         return load_anchors(self.run.root / "priors")
 
     @functools.cached_property
