@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,11 +95,19 @@ def test_export_writes_the_selection_into_run_exports(session, demo_run):
     with pytest.raises(SadgsError, match="nothing to export"):
         session.export_selection()
     session.query(QUERY)
-    session.set_threshold(0.0)
+    # the toy run trains 40 semantic iterations: its relevancy barely leaves 0.5, so cut at its upper decile
+    threshold = float(np.floor(np.quantile(session.relevancy[session.visible], 0.9) * 100) / 100)
+    session.set_threshold(threshold)
     path, count = session.export_selection()
-    assert path == demo_run / "exports" / "red_mug_0.00.ply"
+    assert path == demo_run / "exports" / f"red_mug_{threshold:.2f}.ply"
     exported = load_ply(path)
-    assert len(exported) == count == int(session.visible.sum()) and exported.features is None
+    assert 0 < count == len(exported) < int(session.visible.sum()) and exported.features is None
+    # the same Gaussians as `sadgs export` at that threshold
+    cli_out = demo_run / "exports" / "cli.ply"
+    result = subprocess.run([str(Path(sys.executable).with_name("sadgs")), "export", str(demo_run), "--queries", QUERY,
+                             "--out", str(cli_out), "--query.relevancy-threshold", str(threshold)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    np.testing.assert_array_equal(load_ply(cli_out).means.numpy(), exported.means.numpy())
     session.set_threshold(1.0)
     with pytest.raises(SadgsError, match="lower the threshold"):
         session.export_selection()

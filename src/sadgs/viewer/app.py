@@ -135,7 +135,8 @@ class ViewerApp:
             self.clear_button = gui.add_button("Clear", disabled=off)
             self.status = gui.add_markdown(IDLE_STATUS if session.semantic else "Queries need a semantic stage.")
             self.export = gui.add_button("Export selection", disabled=off,
-                                         hint=f"writes the matches as a 3DGS PLY into {session.run.root / 'exports'}")
+                                         hint=f"writes the object (what `sadgs export` selects at this threshold) as a 3DGS PLY into "
+                                              f"{session.run.root / 'exports'}")
         self.object_buttons = []
         if session.objects:
             with gui.add_folder("Objects (priors/anchors.json)"):

@@ -84,7 +84,9 @@ class ViewerSession:
         self.banner = banner
         self.splats: SplatArrays = splat_arrays(gaussians)
         self.visible = self.splats.opacities[:, 0] >= cfg.query.min_opacity
-        self.threshold = float(cfg.query.relevancy_threshold)
+        given = cfg.query.relevancy_threshold
+        # An RGB-only run answers no query, so its slider only needs a value in range.
+        self.threshold = field.threshold if field is not None else (0.5 if given is None else float(given))
         self.mode: ColourMode = "matches"
         self.label: Optional[str] = None
         self.relevancy: Optional[np.ndarray] = None
@@ -165,11 +167,8 @@ class ViewerSession:
         return result
 
     def _anchor_query(self, vectors: np.ndarray) -> FoldedQuery:
-        """The fast-path decoder for anchor vectors (D,) or (K, D) against the run's canonical phrases and T."""
-        field = self._require_field()
-        decoding = self.cfg.decoding
-        canonical = field.encoder.encode(list(decoding.canonical_phrases))
-        return FoldedQuery(field.head, vectors, canonical, decoding.temperature)
+        """The fast-path decoder for anchor vectors (D,) or (K, D) with the run's relevancy mode and T."""
+        return self._require_field().fold(vectors)
 
     def _require_field(self) -> SemanticField:
         if self.field is None:
@@ -255,16 +254,20 @@ class ViewerSession:
 
     # ---- export and 2D panel --------------------------------------------------------------------
     def export_selection(self) -> tuple[Path, int]:
-        """Write the current selection as a standard 3DGS PLY into RUN/exports/ (name from query and threshold)."""
+        """Write the current query's object as a standard 3DGS PLY into RUN/exports/ (name from query and
+        threshold): the Gaussians `sadgs export` selects (`sadgs.query.extract`) with the slider's threshold."""
         from sadgs.gaussians.ply import save_ply
+        from sadgs.query.extract import extract_object
 
         with self.lock:
-            selected, label, threshold = self.selected(), self.label, self.threshold
-        if selected is None or label is None:
+            folded, label, threshold = self._folded, self.label, self.threshold
+        if folded is None or label is None or self.field is None:
             raise SadgsError("nothing to export: query a text or click an object first")
+        selected = extract_object(self.field, folded, threshold).selected
         count = int(selected.sum())
         if count == 0:
-            raise SadgsError(f"no Gaussian above {threshold:.2f} for {label!r}: lower the threshold first")
+            raise SadgsError(f"no Gaussian puts {self.cfg.query.extract_share:g} of its blending weight inside the masks "
+                             f"r > {threshold:.2f} of {label!r}: lower the threshold first")
         path = self.run.root / EXPORT_FOLDER / f"{query_slug(label)}_{threshold:.2f}.ply"
         path.parent.mkdir(parents=True, exist_ok=True)
         mask = torch.from_numpy(selected).to(self.gaussians.means.device)
