@@ -9,7 +9,7 @@ import torch
 
 from sadgs.errors import SadgsError
 from sadgs.query.calibration import derive_calibration, margins_at_anchors, named_anchors
-from sadgs.query.relevancy import FoldedQuery, scene_negatives, similarity_spread
+from sadgs.query.relevancy import FoldedQuery, anchor_similarity_stats, scene_negatives
 from sadgs.semantic.head import ProjectionHead
 
 D = 8
@@ -43,9 +43,10 @@ def test_negatives_are_the_anchors_matched_clearly_worse_than_the_best():
 
 
 def test_a_query_like_no_object_names_none():
-    spread = similarity_spread(ANCHORS)
+    mean, spread = anchor_similarity_stats(ANCHORS)
     cos = ANCHORS @ ANCHORS.T
-    assert spread == pytest.approx(cos[~np.eye(5, dtype=bool)].std())
+    assert (mean, spread) == pytest.approx((cos[~np.eye(5, dtype=bool)].mean(), cos[~np.eye(5, dtype=bool)].std()))
+    assert (FAR @ ANCHORS.T).max() <= mean + spread < (unit(FAR + 2.0 * PLATE) @ ANCHORS.T).max()
     assert named(FAR) == []  # orthogonal to every anchor
     # weakly like the plate, but no more than two different objects of the scene are alike: still none
     assert named(unit(FAR + 0.2 * PLATE)) == []

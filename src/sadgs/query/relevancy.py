@@ -61,14 +61,13 @@ def _scene_margin_relevancy(q_dots: torch.Tensor, contrast_dots: torch.Tensor, n
     return torch.minimum(canonical, objects)
 
 
-def similarity_spread(anchors: np.ndarray) -> float:
-    """The encoder's similarity spread between the scene's objects: the standard deviation of the cosines
-    between distinct anchors (0 with fewer than two anchors)."""
+def anchor_similarity_stats(anchors: np.ndarray) -> tuple[float, float]:
+    """(μ, σ): the mean and standard deviation of the cosines between distinct anchors, the encoder's similarity
+    spread between the scene's objects."""
     anchors = np.asarray(anchors, np.float64)
-    if len(anchors) < 2:
-        return 0.0
     cos = anchors @ anchors.T
-    return float(cos[~np.eye(len(anchors), dtype=bool)].std())
+    off = cos[~np.eye(len(anchors), dtype=bool)]
+    return float(off.mean()), float(off.std())
 
 
 def scene_negatives(queries: np.ndarray, anchors: np.ndarray, margin_scale: float) -> np.ndarray:
@@ -77,7 +76,7 @@ def scene_negatives(queries: np.ndarray, anchors: np.ndarray, margin_scale: floa
     With s_k = q·a_k (unit text embeddings), s* = max_k s_k, μ and σ the mean and standard deviation of the
     cosines between distinct anchors: when s* ≤ μ + σ the query is no more like any object of the scene
     than two different objects are like each other, so it names none of them and every anchor is a
-    negative (it lights nothing that the field calls an object); otherwise the negatives are the anchors
+    negative (its relevancy is 0 everywhere); otherwise the negatives are the anchors
     with s_k < s* − margin_scale·σ, those it matches clearly worse than its best one.
     """
     queries = np.atleast_2d(np.asarray(queries, np.float64))
@@ -88,10 +87,8 @@ def scene_negatives(queries: np.ndarray, anchors: np.ndarray, margin_scale: floa
     best = sims.max(axis=1, keepdims=True)
     if len(anchors) < 2:
         return np.zeros(sims.shape, dtype=bool)
-    cos = anchors @ anchors.T
-    off = cos[~np.eye(len(anchors), dtype=bool)]
-    spread = float(off.std())
-    names_none = best <= off.mean() + spread
+    mean, spread = anchor_similarity_stats(anchors)
+    names_none = best <= mean + spread
     return (sims < best - margin_scale * spread) | names_none
 
 
