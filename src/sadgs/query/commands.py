@@ -1,12 +1,14 @@
-"""`sadgs query RUN --queries "text"` (relevancy maps, masks, localization) and `sadgs export RUN --queries
-"text" --out F.ply` (the selected Gaussians as a PLY).
+"""`sadgs query RUN --queries "text"` (relevancy maps, masks, localization, figures) and `sadgs export RUN --queries
+"text" --out F.ply` (the queried object's Gaussians as a PLY).
 
-Both start from the run's recorded config (its decoding temperature, canonical phrases and relevancy
-threshold); a flag given here overrides it. Outputs of a query go to `RUN/query/<slug>/`: per view
-`<stem>_relevancy.png` (turbo colour map of r in [0, 1]), `<stem>_overlay.png` (the photo with the relevant
-part tinted and a cross at the most relevant pixel), `<stem>_mask.png` (r > the relevancy threshold),
-`<stem>_relevancy.npy` (float32 H×W), and `query.json` (settings, per-view 2D localization, the 3D position
-of the most relevant Gaussian).
+Both start from the run's recorded config (its relevancy mode, temperature, canonical phrases and relevancy
+threshold; T and the threshold are derived from the run when recorded as None); a flag given here overrides
+it. Outputs of a query go to `RUN/query/<slug>/`, rendered at `--query.image-size` pixels on the long side:
+per view `<stem>_relevancy.png` (turbo colour map over the query's range), `<stem>_overlay.png` (the RGB
+render with the mask outlined and the most relevant pixel marked), `<stem>_mask.png` (r > the relevancy
+threshold), `<stem>_relevancy.npy` (float32 H×W); `figure.png` (RGB / relevancy with colour bar / mask, side
+by side over a few views); `object.png` (the extracted object rendered alone); and `query.json` (settings,
+per-view mask area and best pixel, the 3D position of the most relevant Gaussian).
 """
 
 from __future__ import annotations
@@ -47,8 +49,9 @@ class QueryCommand:
 
 @dataclass
 class ExportCommand:
-    """Write the Gaussians a text query selects (per-Gaussian relevancy above the threshold; with several
-    queries, their union) as a standard 3DGS PLY."""
+    """Write the Gaussians that make up the queried object (their blending weight over the training views lies
+    mostly inside the query's 2D masks; the connected part around the best match; with several queries, the
+    union) as a standard 3DGS PLY."""
 
     run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """Run folder with a complete semantic stage."""
