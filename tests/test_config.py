@@ -11,6 +11,7 @@ def test_paper_preset_has_the_papers_schedule_and_loss():
     g = cfg.semantic.gsfl
     assert (g.depth_lambda, g.tau_conf_start, g.tau_conf_end, g.tau_acc, g.margin) == (0.1, 0.50, 0.65, 0.60, 0.05)
     assert (g.anchor_every, g.anchor_momentum) == (500, 0.999)
+    assert g.depth_term == "absolute"  # exp(−0.1 |∇D|), the paper's geometric term
     assert g.warmup_fraction * cfg.semantic.iterations == 5000 and g.ramp_fraction * cfg.semantic.iterations == 10_000
     assert cfg.decoding.temperature == 0.1 and cfg.decoding.canonical_phrases == ("object", "things", "stuff", "texture")
     assert cfg.preset == "paper" and cfg.runtime.deterministic is False
@@ -21,6 +22,7 @@ def test_demo_preset_departures_are_the_documented_ones():
     assert demo.semantic.background_weight == 1.0 and demo.semantic.background_phrases == ("background",)
     assert demo.decoding.temperature == 1.0 and demo.query.relevancy_threshold == 0.6
     assert demo.preset == "demo" and demo.runtime.deterministic is True
+    assert demo.semantic.gsfl.depth_term == "relative" and demo.semantic.gsfl.anchor_every == 15
     assert demo.geometry.iterations < paper.geometry.iterations and demo.semantic.iterations < paper.semantic.iterations
 
 

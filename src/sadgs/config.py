@@ -430,7 +430,7 @@ def demo_preset() -> PipelineConfig:
         iterations=600,
         checkpoint_every=200,
         lr_features=1e-2,
-        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15),
+        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15, depth_term="relative"),
         background_weight=1.0,
     )
     cfg.decoding = dataclasses.replace(cfg.decoding, temperature=1.0)
