@@ -205,10 +205,15 @@ def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequen
             for i, (key, label, colour) in enumerate(keys):
                 mean = [100 * (cells[v][key]["mean"] or 0.0) for v in variants]
                 std = [100 * (cells[v][key]["std"] or 0.0) for v in variants]
-                ax.barh(y + (i - (len(keys) - 1) / 2) * height, mean, height, xerr=std, label=label, color=colour, capsize=3)
+                rows = y + (i - (len(keys) - 1) / 2) * height
+                ax.barh(rows, mean, height, xerr=std, label=label, color=colour, capsize=3)
+                for row_y, value, present in zip(rows, mean, (cells[v][key]["mean"] is not None for v in variants)):
+                    if present:
+                        ax.text(value, row_y, f" {value:.2f}" if value < 1 else f" {value:.1f}", va="center", fontsize=9)
             ax.set_yticks(y, variants, fontsize=11)
             ax.invert_yaxis()
-            ax.set_title(f"{mode}: {title}", fontsize=13)
+            seeds = max(cells[v][keys[0][0]]["seeds"] for v in variants)
+            ax.set_title(f"{mode}: {title}, {seeds} seed{'s' if seeds != 1 else ''}", fontsize=13)
             ax.grid(axis="x", alpha=0.3)
             ax.legend(fontsize=10, loc="lower right")
 
