@@ -156,7 +156,7 @@ def test_host_tuned_build_falls_back_to_portable_flags(monkeypatch):
     assert tried == [cpu_backend.HOST_CFLAGS, cpu_backend.PORTABLE_CFLAGS]
 
 
-def test_host_tuned_builds_are_cached_per_cpu(monkeypatch):
+def test_builds_are_cached_per_cpu_and_per_torch_install(monkeypatch):
     from sadgs.render import cpu_backend
 
     here = cpu_backend.build_directory(cpu_backend.HOST_CFLAGS)
@@ -164,3 +164,5 @@ def test_host_tuned_builds_are_cached_per_cpu(monkeypatch):
     monkeypatch.setattr(cpu_backend, "host_signature", lambda: "another cpu")
     assert cpu_backend.build_directory(cpu_backend.HOST_CFLAGS) != here
     assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) == portable
+    monkeypatch.setattr(cpu_backend, "torch_install", lambda: "/another/venv/site-packages/torch")
+    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) != portable

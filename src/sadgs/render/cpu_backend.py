@@ -55,9 +55,16 @@ def host_signature() -> str:
     return signature
 
 
+def torch_install() -> str:
+    """Where this torch lives: the build commands name its headers and libraries by path, so two environments
+    (a fresh clone's venv beside another) sharing one folder would rebuild it for each other in turn."""
+    return str(Path(torch.__file__).resolve().parent)
+
+
 def build_directory(cflags: list[str] = HOST_CFLAGS) -> Path:
     host = host_signature() if "-march=native" in cflags else ""
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode()).hexdigest()[:12]
+    key = SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode() + torch_install().encode()
+    digest = hashlib.sha256(key).hexdigest()[:12]
     return cache_root() / f"rasterize_cpu-torch{torch.__version__.replace('+', '_')}-{digest}"
 
 
