@@ -207,9 +207,9 @@ def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequen
                 std = [100 * (cells[v][key]["std"] or 0.0) for v in variants]
                 rows = y + (i - (len(keys) - 1) / 2) * height
                 ax.barh(rows, mean, height, xerr=std, label=label, color=colour, capsize=3)
-                for row_y, value, present in zip(rows, mean, (cells[v][key]["mean"] is not None for v in variants)):
+                for row_y, value, err, present in zip(rows, mean, std, (cells[v][key]["mean"] is not None for v in variants)):
                     if present:
-                        ax.text(value, row_y, f" {value:.2f}" if value < 1 else f" {value:.1f}", va="center", fontsize=9)
+                        ax.text(value + err, row_y, f"  {value:.2f}" if value < 1 else f"  {value:.1f}", va="center", fontsize=9)
             ax.set_yticks(y, variants, fontsize=11)
             ax.invert_yaxis()
             seeds = max(cells[v][keys[0][0]]["seeds"] for v in variants)
