@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
+
+# A shell that starts pytest in the background without job control (`cmd &` in a script, nohup) makes it
+# ignore SIGINT, and an ignored signal stays ignored in every process it starts: the Ctrl-C tests would then
+# send an interrupt nobody receives. Python's own handler is reset to the default in each child at exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = next(
