@@ -58,6 +58,32 @@ def read_json(path: Path | str) -> Any:
         raise input_error(path, f"not valid JSON ({exc})", "fix or regenerate the file") from None
 
 
+def read_yaml(path: Path | str, kind: str, missing_fix: str) -> Any:
+    """Parse a user's YAML file (a scene spec, a batch manifest); a missing or unparsable file is a one-line
+    SadgsError naming it."""
+    import yaml
+
+    from sadgs.errors import input_error
+
+    path = Path(path)
+    if not path.is_file():
+        raise input_error(path, f"{kind} not found", missing_fix)
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        problem = str(exc).replace("\n", " ")
+        raise input_error(path, f"not valid YAML ({problem})", f"fix the {kind}") from None
+
+
+def write_figure(path: Path | str, fig: Any, dpi: float | None = None) -> None:
+    """Save a matplotlib figure as a PNG (atomically) and close it; `dpi` None keeps the figure's own."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
+
+
 def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)

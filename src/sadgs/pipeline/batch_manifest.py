@@ -35,6 +35,7 @@ from typing import Any, Literal, Optional, Union, get_args, get_origin
 
 from sadgs.config import SECTION_NAMES, PipelineConfig, preset
 from sadgs.errors import SadgsError, input_error
+from sadgs.io import read_yaml
 
 TOP_KEYS = ("defaults", "scenes")
 RUN_KEYS = ("preset", "queries", "protocol", "frames")
@@ -219,16 +220,8 @@ def _scene(raw: Any, index: int, base_cfg: PipelineConfig, defaults: dict[str, A
 
 def load_manifest(path: Path) -> Manifest:
     """Read and check a manifest; whole-batch problems raise, a scene's own problems go into its `error`."""
-    import yaml
-
     path = Path(path)
-    if not path.is_file():
-        raise input_error(path, "manifest not found", "pass a YAML file with `scenes: [{name, data}, ...]`")
-    try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        problem = str(exc).replace("\n", " ")
-        raise input_error(path, f"not valid YAML ({problem})", "fix the manifest") from None
+    raw = read_yaml(path, "manifest", "pass a YAML file with `scenes: [{name, data}, ...]`")
     if not isinstance(raw, dict) or not isinstance(raw.get("scenes"), list) or not raw["scenes"]:
         raise input_error(path, "no scenes", "a manifest lists `scenes: [{name: a, data: path/to/a}, ...]`")
     unknown = [k for k in raw if k not in TOP_KEYS]

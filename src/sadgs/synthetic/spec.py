@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from sadgs.errors import input_error
+from sadgs.io import read_yaml
 
 DEFAULT_SPEC = Path(__file__).with_name("tabletop.yaml")
 
@@ -465,16 +466,8 @@ def spec_from_dict(data: Any) -> SceneSpec:
 
 def load_spec(path: Path | str | None = None) -> SceneSpec:
     """Read a scene spec (YAML); `None` reads the default tabletop spec shipped with sadgs."""
-    import yaml
-
     path = Path(path) if path is not None else DEFAULT_SPEC
-    if not path.is_file():
-        raise input_error(path, "spec file not found", "pass an existing YAML file to --spec, or omit --spec for the default")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        problem = str(exc).replace("\n", " ")
-        raise input_error(path, f"not valid YAML ({problem})", "fix the spec file") from None
+    data = read_yaml(path, "spec file", "pass an existing YAML file to --spec, or omit --spec for the default")
     try:
         return spec_from_dict(data)
     except ValueError as exc:
