@@ -157,7 +157,7 @@ def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sadgs.io import atomic_path
+    from sadgs.io import write_figure
 
     temps = np.asarray(grid["temperatures"], float)
     thresholds = np.asarray(grid["mask_thresholds"], float)
@@ -178,9 +178,7 @@ def plot_sweep(path: Path, grid: dict[str, Any]) -> None:
     ax.legend(loc="lower right", fontsize=7)
     ax.set_title(f"{grid['protocol']}: mIoU over T and the mask threshold")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    write_figure(path, fig)
 
 
 def result_markdown(result: "ProtocolResult", frames: FrameSelection, temperature: float, relevancy: str = "canonical") -> str:

@@ -12,7 +12,7 @@ import torch
 from sadgs.gaussians.model import Gaussians
 from sadgs.geometry.images import ImageCache
 from sadgs.geometry.metrics import lpips_scorer, psnr, ssim
-from sadgs.io import atomic_path
+from sadgs.io import atomic_path, write_figure
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera, Scene
 
@@ -103,6 +103,4 @@ def plot_training_curve(history: list[dict[str, float]], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_yscale("log")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
+    write_figure(path, fig, dpi=100)

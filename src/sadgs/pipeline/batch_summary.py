@@ -16,7 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional
 
-from sadgs.io import atomic_path, write_json, write_text
+from sadgs.io import write_figure, write_json, write_text
 
 STAGE_COLUMNS = ("geometry", "priors", "semantic", "query", "eval")
 """Stage-time columns of summary.md; `eval` is the sum of every protocol's evaluation."""
@@ -122,9 +122,7 @@ def write_chart(path: Path, summary: dict[str, Any]) -> None:
     ax.set_title(f"sadgs batch {Path(summary['manifest']).name}: mIoU per scene", fontsize=15)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    write_figure(path, fig, dpi=120)
 
 
 def write_summary(out: Path, manifest: Path, scenes: dict[str, dict[str, Any]]) -> dict[str, Any]:

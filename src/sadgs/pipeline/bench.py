@@ -192,7 +192,7 @@ def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequen
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sadgs.io import atomic_path
+    from sadgs.io import write_figure
 
     modes = list(summary)
     fig, axes = plt.subplots(len(modes), 2, figsize=(16, 4.2 * len(modes)), squeeze=False)
@@ -221,9 +221,7 @@ def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequen
         bars(axes[row, 1], [("gsfl_fixed_share", "fixed (% of wrong pixels)", "#2ca02c"),
                             ("gsfl_broken_share", "broken (% of right pixels)", "#d62728")], "GSFL vs ground truth (%)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    write_figure(path, fig, dpi=100)
 
 
 def run_bench(

@@ -19,7 +19,7 @@ import numpy as np
 
 from sadgs.config import AnchorConfig
 from sadgs.errors import SadgsError, input_error
-from sadgs.io import atomic_path, read_json, write_json
+from sadgs.io import atomic_path, read_json, write_figure, write_json
 
 ANCHORS_FORMAT = "sadgs-anchors/1"
 
@@ -195,6 +195,4 @@ def plot_anchor_similarity(anchors: Anchors, path: Path | str, mark: float = 0.7
     ax.set_title(f"anchor cosine similarity ({anchors.encoder}); {len(pairs)} pairs > {mark:.2f} boxed", fontsize=9)
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
+    write_figure(path, fig, dpi=120)

@@ -207,7 +207,7 @@ def plot_tracks(cameras, maps, order, load_image, path: Path, n_views: int = 8) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sadgs.io import atomic_path
+    from sadgs.io import write_figure
 
     picks = [order[int(round(p))] for p in np.linspace(0, len(order) - 1, min(n_views, len(order)))]
     palette = np.random.default_rng(0).uniform(0.2, 1.0, size=(max(int(m.max()) for m in maps) + 1, 3))
@@ -229,9 +229,7 @@ def plot_tracks(cameras, maps, order, load_image, path: Path, n_views: int = 8) 
         ax.set_title(cameras[index].name, fontsize=8)
     fig.suptitle(f"tracked ids in {len(picks)} of {len(order)} views (same colour = same track)", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
-    plt.close(fig)
+    write_figure(path, fig, dpi=100)
 
 
 def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Path, encoder: TextEncoder) -> list[Path]:

@@ -11,7 +11,7 @@ import torch
 
 from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError
-from sadgs.io import atomic_path, write_json
+from sadgs.io import atomic_path, write_figure, write_json
 from sadgs.query.cameras import camera_with_long_side
 from sadgs.query.extract import extract_object
 from sadgs.query.field import SemanticField, check_query
@@ -98,9 +98,7 @@ def query_figure(path: Path, text: str, views: Sequence[dict[str, Any]], thresho
             ax.set_yticks([])
     fig.suptitle(f'"{text}"', fontsize=12)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    write_figure(path, fig)
 
 
 def object_figure(path: Path, text: str, renders: Sequence[tuple[str, np.ndarray]], count: int, total: int) -> None:
@@ -119,9 +117,7 @@ def object_figure(path: Path, text: str, renders: Sequence[tuple[str, np.ndarray
         ax.set_yticks([])
     fig.suptitle(f'"{text}" in 3D: {count} of {total} Gaussians, rendered alone', fontsize=12)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    write_figure(path, fig)
 
 
 def render_alone(field: SemanticField, selected: np.ndarray, cameras: Sequence[Any]) -> list[tuple[str, np.ndarray]]:

@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sadgs.io import atomic_path
+from sadgs.io import write_figure
 
 
 def running_mean(values: Sequence[float], window: int) -> np.ndarray:
@@ -30,11 +30,7 @@ def _window(n: int) -> int:
 
 
 def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    write_figure(path, fig, dpi=110)
 
 
 def plot_loss(path: Path, steps: Sequence[int], losses: Sequence[float]) -> None:
