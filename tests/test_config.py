@@ -1,6 +1,7 @@
 """The presets: `paper` is the paper's method and numbers; `demo` only departs where documented."""
 
-from sadgs.config import PipelineConfig, demo_preset, from_dict, paper_preset, to_dict
+from sadgs.config import PipelineConfig, demo_preset, paper_preset, to_dict
+from sadgs.typed import build
 
 
 def test_paper_preset_has_the_papers_schedule_and_loss():
@@ -28,7 +29,9 @@ def test_demo_preset_departures_are_the_documented_ones():
 
 def test_config_round_trips_through_json_dicts():
     cfg = demo_preset()
-    assert from_dict(PipelineConfig, to_dict(cfg)) == cfg
+    import json
+
+    assert build(PipelineConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
 
 
 def test_a_run_folder_records_its_format_and_refuses_another(tmp_path):

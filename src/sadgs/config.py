@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional, Tuple
 
+from sadgs.errors import input_error
+from sadgs.typed import SettingError, build
+
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
 PresetName = Literal["paper", "demo"]
 ProtocolName = Literal["lerf-ovs", "lerf-ovs-v2", "mip360-gags", "3d-ovs", "3d-ovs-v2"]
@@ -478,11 +481,16 @@ def differences(old: object, new: object, prefix: str = "") -> list[str]:
     return sorted(changes)
 
 
-def settings_to_resume(sections: list[tuple[str, object, dict]]) -> list:
+def settings_to_resume(sections: list[tuple[str, object, dict]], checkpoint: Path) -> list:
     """For `--resume`: each (section name, the command line's section, the checkpoint's `to_dict` of it) gives
     the checkpoint's section, the settings a run continues with; the command-line settings that differ from
-    them are named in one printed line (they are ignored)."""
-    saved = [from_dict(type(current), stored) for _, current, stored in sections]
+    them are named in one printed line (they are ignored). A section the checkpoint holds in a form this
+    version cannot take is a one-line error naming the file and key."""
+    try:
+        saved = [build(type(current), stored, name) for name, current, stored in sections]
+    except SettingError as exc:
+        raise input_error(checkpoint, f"settings this sadgs cannot resume with ({exc})",
+                          "rerun the stage without --resume") from None
     ignored = [change for (name, current, _), kept in zip(sections, saved) for change in differences(current, kept, name)]
     if ignored:
         print(f"resuming with the checkpoint's settings (command line → checkpoint): {', '.join(ignored)}")
@@ -494,27 +502,6 @@ def _show(value: object) -> str:
 
 
 def to_dict(cfg: object) -> dict:
-    """A JSON-ready dict of a config dataclass."""
-    return dataclasses.asdict(cfg)  # type: ignore[arg-type]
-
-
-def from_dict(cls: type, data: dict):
-    """Rebuild a (nested) config dataclass from `to_dict` output, ignoring unknown keys from newer versions."""
-    kwargs = {}
-    hints = {f.name: f for f in dataclasses.fields(cls)}
-    import typing
-
-    types = typing.get_type_hints(cls)
-    for name, value in data.items():
-        if name not in hints:
-            continue
-        tp = types[name]
-        if dataclasses.is_dataclass(tp) and isinstance(value, dict):
-            kwargs[name] = from_dict(tp, value)
-        elif tp in (Path, Optional[Path]) and isinstance(value, str):
-            kwargs[name] = Path(value)
-        elif isinstance(value, list):
-            kwargs[name] = tuple(value)
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
+    """A JSON-ready dict of a config dataclass (paths as strings, so a checkpoint holding it loads with
+    `torch.load(weights_only=True)`)."""
+    return dataclasses.asdict(cfg, dict_factory=lambda items: {k: str(v) if isinstance(v, Path) else v for k, v in items})

@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from sadgs import __version__
-from sadgs.config import PipelineConfig, from_dict, preset, to_dict, with_sections
+from sadgs.config import PipelineConfig, preset, to_dict, with_sections
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import read_json, write_json
+from sadgs.typed import SettingError, build
 
 STATUSES = ("running", "interrupted", "failed", "complete")
 RUN_FORMAT = 2
@@ -181,10 +182,11 @@ class RunFolder:
             raise input_error(self.config_path, f"made by {made_by} (run format {recorded.get('run_format', 1)}), "
                               f"which this sadgs {__version__} (format {RUN_FORMAT}) does not read",
                               "rerun the capture into a new --out, or use the sadgs that made it")
+        settings = {k: v for k, v in recorded.items() if k not in ("sadgs_version", "run_format")}
         try:
-            return from_dict(PipelineConfig, recorded)
-        except (TypeError, ValueError) as exc:
-            raise input_error(self.config_path, f"not a sadgs run config ({exc})") from None
+            return build(PipelineConfig, settings)
+        except SettingError as exc:
+            raise input_error(self.config_path, str(exc), "fix that key, or rerun the capture into a new --out") from None
 
     def record_overrides(self, command: str, changes: list[str]) -> None:
         """Note in the manifest which recorded settings a command's flags changed."""

@@ -69,7 +69,7 @@ def test_defaults_and_overrides_build_each_scene_config(scene, tmp_path):
     ({"name": "a"}, "scenes[0] (a): no data"),
     ({"name": "a b", "data": "{scene}"}, "scenes[0] (a b): name 'a b' is not a folder name"),
     ({"name": "a", "data": "{scene}", "overrides": {"geometry": {"iteratons": 5}}},
-     "scenes[0] (a).overrides.geometry.iteratons: unknown setting (known: iterations,"),
+     "scenes[0] (a).overrides.geometry.iteratons: unknown key (known: iterations,"),
     ({"name": "a", "data": "{scene}", "overrides": {"geometry": {"iterations": "many"}}},
      "scenes[0] (a).overrides.geometry.iterations: 'many' is not an integer"),
     ({"name": "a", "data": "{scene}", "overrides": {"geometry": {"background": [1, 1]}}},

@@ -126,12 +126,12 @@ def test_a_crash_leaves_no_scene_behind(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     "mutate, message",
     [
-        (lambda d: d.update(colour=1), "unknown key 'colour'"),
+        (lambda d: d.update(colour=1), "colour: unknown key"),
         (lambda d: d["objects"][0]["parts"][0].update(shape="blob"), "objects[0].parts[0].shape"),
         (lambda d: d["objects"][1]["parts"][0].pop("radius"), "objects[1].parts[0].radius: required"),
         (lambda d: d["tracker"]["missed"].update(rate=1.5), "tracker.missed.rate"),
         (lambda d: d["tracker"]["id_switch"].update(pairs=[["red_mug", "teapot"]]), "no object named 'teapot'"),
-        (lambda d: d["image"].update(width="wide"), "image.width: expected an integer"),
+        (lambda d: d["image"].update(width="wide"), "image.width: 'wide' is not an integer"),
         (lambda d: d.update(objects=d["objects"][:3]), "expected 8 to 254 objects"),
         (lambda d: d["objects"][0]["parts"][0].update(height=-0.1), "objects[0].parts[0].height: must be positive"),
         (lambda d: d["objects"][1]["parts"][0].update(thickness=0.5), "objects[1].parts[0].thickness"),

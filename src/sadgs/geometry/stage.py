@@ -43,7 +43,8 @@ def run_geometry(data: Path, out: Path, pipeline: PipelineConfig, runtime: Runti
     state = None
     if resume:
         state = load_checkpoint(checkpoint_path)
-        cfg, data_cfg = settings_to_resume([("geometry", cfg, state["geometry_config"]), ("data", data_cfg, state["data_config"])])
+        cfg, data_cfg = settings_to_resume([("geometry", cfg, state["geometry_config"]), ("data", data_cfg, state["data_config"])],
+                                           checkpoint_path)
     else:
         run.refuse_unfinished(STAGE, checkpoint_path, "delete the folder to start over")
 

@@ -31,11 +31,12 @@ import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional, Union, get_args, get_origin
+from typing import Any, Optional
 
 from sadgs.config import SECTION_NAMES, PipelineConfig, preset
 from sadgs.errors import SadgsError, input_error
 from sadgs.io import read_yaml
+from sadgs.typed import SettingError, convert, update
 
 TOP_KEYS = ("defaults", "scenes")
 RUN_KEYS = ("preset", "queries", "protocol", "frames")
@@ -68,72 +69,12 @@ class Manifest:
     scenes: list[SceneEntry] = field(default_factory=list)
 
 
-def _describe(tp: Any) -> str:
-    if get_origin(tp) is Literal:
-        return "one of " + ", ".join(map(str, get_args(tp)))
-    if get_origin(tp) is Union:
-        return " or ".join(_describe(a) for a in get_args(tp))
-    if get_origin(tp) is tuple:
-        return "a list"
-    return {type(None): "null", bool: "true or false", int: "an integer", float: "a number", str: "a string",
-            Path: "a path"}.get(tp, getattr(tp, "__name__", str(tp)))
-
-
 def _checked(value: Any, tp: Any, where: str, base: Path) -> Any:
     """`value` from YAML as the config field's type `tp` wants it; a mismatch is a one-line error."""
-    origin = get_origin(tp)
-    if origin is Union:
-        if value is None and type(None) in get_args(tp):
-            return None
-        for option in (a for a in get_args(tp) if a is not type(None)):
-            try:
-                return _checked(value, option, where, base)
-            except SadgsError:
-                continue
-    elif origin is Literal:
-        if value in get_args(tp):
-            return value
-    elif origin is tuple:
-        args = get_args(tp)
-        if isinstance(value, list):
-            if len(args) == 2 and args[1] is Ellipsis:
-                return tuple(_checked(v, args[0], f"{where}[{i}]", base) for i, v in enumerate(value))
-            if len(value) == len(args):
-                return tuple(_checked(v, a, f"{where}[{i}]", base) for i, (v, a) in enumerate(zip(value, args)))
-    elif tp is bool:
-        if isinstance(value, bool):
-            return value
-    elif tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif tp is str:
-        if isinstance(value, str):
-            return value
-    elif tp is Path:
-        if isinstance(value, str):
-            return (base / value).resolve() if not Path(value).expanduser().is_absolute() else Path(value).expanduser()
-    raise SadgsError(f"{where}: {value!r} is not {_describe(tp)}")
-
-
-def apply_settings(obj: Any, settings: Any, where: str, base: Path) -> Any:
-    """`obj` (a config dataclass) with the nested mapping `settings` put in, every key and type checked."""
-    if not isinstance(settings, dict):
-        raise SadgsError(f"{where}: expected a mapping of settings, got {settings!r}")
-    hints = typing.get_type_hints(type(obj))
-    names = [f.name for f in dataclasses.fields(obj)]
-    changes = {}
-    for key, value in settings.items():
-        if key not in names:
-            raise SadgsError(f"{where}.{key}: unknown setting (known: {', '.join(names)})")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            changes[key] = apply_settings(current, value, f"{where}.{key}", base)
-        else:
-            changes[key] = _checked(value, hints[key], f"{where}.{key}", base)
-    return dataclasses.replace(obj, **changes)
+    try:
+        return convert(value, tp, where, base)
+    except SettingError as exc:
+        raise SadgsError(str(exc)) from None
 
 
 def _sections(cfg: PipelineConfig, mapping: dict[str, Any], where: str, base: Path) -> PipelineConfig:
@@ -142,8 +83,10 @@ def _sections(cfg: PipelineConfig, mapping: dict[str, Any], where: str, base: Pa
             raise SadgsError(f"{where}.{section}: not a config section (sections: "
                              f"{', '.join(s for s in SECTION_NAMES if s != 'evaluation')}; labels, protocol and "
                              "frames are scene keys)")
-        cfg = dataclasses.replace(cfg, **{section: apply_settings(getattr(cfg, section), settings,
-                                                                  f"{where}.{section}", base)})
+        try:
+            cfg = dataclasses.replace(cfg, **{section: update(getattr(cfg, section), settings, f"{where}.{section}", base)})
+        except SettingError as exc:
+            raise SadgsError(str(exc)) from None
     return cfg
 
 

@@ -45,7 +45,7 @@ def run_semantic(
     checkpoint = None
     if resume:
         checkpoint = read_checkpoint(checkpoint_path)
-        (semantic,) = settings_to_resume([("semantic", semantic, checkpoint["semantic"])])
+        (semantic,) = settings_to_resume([("semantic", semantic, checkpoint["semantic"])], checkpoint_path)
     else:
         run.refuse_unfinished("semantic", checkpoint_path, "delete RUN/semantic to start over")
     cfg = dataclasses.replace(run.load_config(), semantic=semantic)

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 from sadgs.errors import input_error
 from sadgs.io import read_yaml
+from sadgs.typed import build
 
 DEFAULT_SPEC = Path(__file__).with_name("tabletop.yaml")
 
@@ -307,60 +307,6 @@ class SceneSpec:
 OUTLIER_KINDS = ("neighbour", "background", "wrong_attribute")
 
 
-def _convert(tp: Any, value: Any, where: str) -> Any:
-    """Turn parsed YAML into the annotated type, or raise a ValueError naming the key."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union:
-        inner = [a for a in args if a is not type(None)]
-        return None if value is None else _convert(inner[0], value, where)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a mapping, got {value!r}")
-        return _build(tp, value, where)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ValueError(f"{where}: expected {len(args)} values, got {len(value)}")
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise TypeError(f"unsupported spec type {tp}")
-
-
-def _build(cls: type, data: dict, where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ValueError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(names)})")
-    kwargs = {}
-    for name, f in names.items():
-        key = f"{where}.{name}" if where else name
-        if name in data:
-            kwargs[name] = _convert(hints[name], data[name], key)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
-            raise ValueError(f"{key}: missing")
-    return cls(**kwargs)
-
-
 def _validate(spec: SceneSpec) -> None:
     """Checks that the types alone do not express; raises ValueError naming the key."""
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", spec.scene) or spec.scene.startswith("."):
@@ -459,7 +405,7 @@ def spec_from_dict(data: Any) -> SceneSpec:
     """Build and validate a spec from parsed YAML; raises ValueError naming the offending key."""
     if not isinstance(data, dict):
         raise ValueError("the spec must be a mapping at the top level")
-    spec = _build(SceneSpec, data, "")
+    spec = build(SceneSpec, data)
     _validate(spec)
     return spec
 
