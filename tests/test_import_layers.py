@@ -7,7 +7,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "sadgs"
 LAYERS = [
-    {"__init__", "config", "errors", "io", "runs"},
+    {"__init__", "config", "errors", "io", "runs", "training", "typed"},
     {"scene"},
     {"gaussians", "render", "runtime"},
     {"geometry", "priors"},

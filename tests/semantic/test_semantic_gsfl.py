@@ -216,7 +216,7 @@ def test_resume_mid_ramp_from_the_state_dict_equals_no_interruption():
     torch.save(first.state_dict(), buffer)
     buffer.seek(0)
     resumed = GeoSemanticFeedback(cfg, 40, torch.eye(3))
-    resumed.load_state_dict(torch.load(buffer, weights_only=False))
+    resumed.load_state_dict(torch.load(buffer, weights_only=True))
     tail = run_loop(resumed, range(17, 40))
     assert head + tail == given
     torch.testing.assert_close(resumed.anchors, straight.anchors, rtol=0, atol=0)

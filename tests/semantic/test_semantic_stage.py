@@ -4,6 +4,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,6 +93,52 @@ def test_interrupt_and_resume_continue_exactly(tiny_run, tmp_path, minilm):
     a = load_ply(tiny_run / "semantic" / "point_cloud.ply").features
     b = load_ply(reference_run / "semantic" / "point_cloud.ply").features
     torch.testing.assert_close(a, b)
+
+
+SADGS = str(Path(sys.executable).parent / "sadgs")
+TINY_FLAGS = ("--runtime.device", "cpu", "--runtime.backend", "torch", "--semantic.iterations", "40",
+              "--semantic.checkpoint-every", "25", "--semantic.gsfl.anchor-every", "10")
+"""`tiny_config(40)` as a user types it."""
+
+
+def test_ctrl_c_inside_an_iteration_then_resume_gives_the_uninterrupted_outputs(tiny_run, tmp_path, minilm):
+    """A real SIGINT lands while iteration 19 renders (its view already taken from the order, GSFL, the EMA and
+    Adam still to run). The run finishes that iteration, checkpoints after it and exits 130; `sadgs semantic
+    --resume` then ends with exactly the outputs and final state of an uninterrupted run: features, φ, GSFL
+    rows and anchors, the EMA sums, the loss rows and the view order."""
+    from sadgs.gaussians.ply import load_ply
+
+    reference = make_tiny_run(tmp_path / "reference", minilm)
+    straight = subprocess.run([SADGS, "semantic", str(reference), *TINY_FLAGS], capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr[-2000:]
+
+    driver = Path(__file__).with_name("interrupt_in_iteration.py")
+    pressed = subprocess.run([sys.executable, str(driver), "19", "semantic", str(tiny_run), *TINY_FLAGS],
+                             capture_output=True, text=True, timeout=600)
+    assert pressed.returncode == 130, pressed.stderr[-2000:]
+    said = pressed.stdout + pressed.stderr
+    assert "finishing this iteration" in said and "checkpoint at iteration 20 written" in said, said[-2000:]
+    assert RunFolder(tiny_run).stage_status("semantic") == "interrupted"
+    halfway = torch.load(tiny_run / "semantic" / "checkpoint.pt", weights_only=True)
+    assert halfway["step"] == 20 and len(halfway["loss_rows"]) == 20 and len(halfway["gsfl"]["rows"]) == 20
+
+    resumed = subprocess.run([SADGS, "semantic", str(tiny_run), "--resume", *TINY_FLAGS], capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    a, b = tiny_run / "semantic", reference / "semantic"
+    for name in ("loss.csv", "gsfl.csv", "gsfl_truth.csv", "head.safetensors"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    torch.testing.assert_close(load_ply(a / "point_cloud.ply").features, load_ply(b / "point_cloud.ply").features,
+                               rtol=0, atol=0)
+    final, expected = (torch.load(d / "checkpoint.pt", weights_only=True) for d in (a, b))
+    assert final["step"] == expected["step"] == 40
+    assert final["order"] == expected["order"] and final["rng"] == expected["rng"]
+    assert final["loss_rows"] == expected["loss_rows"] and final["gsfl"]["rows"] == expected["gsfl"]["rows"]
+    for key in ("anchors",):
+        torch.testing.assert_close(final["gsfl"][key], expected["gsfl"][key], rtol=0, atol=0)
+    for key in ("sums", "counts"):
+        torch.testing.assert_close(final["gsfl"]["ema"][key], expected["gsfl"]["ema"][key], rtol=0, atol=0)
+    torch.testing.assert_close(final["features"], expected["features"], rtol=0, atol=0)
 
 
 def test_gsfl_off_writes_no_gsfl_outputs(tiny_run):

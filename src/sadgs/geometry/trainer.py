@@ -10,17 +10,12 @@ statistics, step, RNG state) goes into the checkpoint, so an interrupted run res
 from __future__ import annotations
 
 import math
-import signal
-import threading
-import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Iterator, Optional
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from sadgs.config import DataConfig, GeometryConfig, to_dict
 from sadgs.errors import SadgsError, input_error
@@ -32,14 +27,11 @@ from sadgs.geometry.metrics import psnr, ssim
 from sadgs.io import atomic_path
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera, Scene
+from sadgs.training import StepHook, run_training
 
 CHECKPOINT_FORMAT = 1
 PARAM_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN")
 """The `ParameterDict` keys gsplat's strategy expects (`scales` log, `opacities` logit)."""
-
-StepHook = Callable[[int], None]
-"""Called after each completed iteration with the number of iterations done; raising KeyboardInterrupt
-there stops the run exactly as Ctrl-C does (a checkpoint of that state is written)."""
 
 
 def means_lr(cfg: GeometryConfig, extent: float, step: int) -> float:
@@ -50,31 +42,6 @@ def means_lr(cfg: GeometryConfig, extent: float, step: int) -> float:
 
 def active_sh_degree(cfg: GeometryConfig, step: int) -> int:
     return min(step // max(cfg.sh_degree_interval, 1), cfg.sh_degree)
-
-
-class _InterruptRequest:
-    """Turns the first Ctrl-C into a request honoured between iterations; a second one stops at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    @contextmanager
-    def installed(self) -> Iterator[None]:
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-
-        def handler(signum: int, frame: Any) -> None:
-            if self.requested:
-                raise KeyboardInterrupt
-            self.requested = True
-            tqdm.write("interrupt: finishing this iteration and writing a checkpoint (Ctrl-C again to quit now)")
-
-        previous = signal.signal(signal.SIGINT, handler)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGINT, previous)
 
 
 class GeometryTrainer:
@@ -200,44 +167,26 @@ class GeometryTrainer:
             return float(loss.item()), psnr(image.detach(), target)
 
     # ---- the loop --------------------------------------------------------------------------------------
+    def iteration(self) -> None:
+        loss, step_psnr = self.train_step()
+        self._record(loss, step_psnr)
+
+    def postfix(self) -> dict[str, str]:
+        last = self.history[-1] if self.history else None
+        if last is None:
+            return {"n": str(len(self))}
+        return {"loss": f"{last['loss']:.4f}", "psnr": f"{last['psnr']:.2f}", "n": str(len(self))}
+
     def train(self, checkpoint_path: Optional[Path] = None, on_step: Optional[StepHook] = None,
               progress: bool = True) -> None:
-        """Train up to `cfg.iterations`. On Ctrl-C (or KeyboardInterrupt from `on_step`) write a checkpoint of
-        the last completed iteration and re-raise KeyboardInterrupt."""
-        cfg = self.cfg
-        log_every = max(1, cfg.iterations // 300)
-        interrupt = _InterruptRequest()
-        bar = tqdm(total=cfg.iterations, initial=self.step, desc="geometry", disable=not progress,
-                   dynamic_ncols=True, mininterval=0.5)
-        try:
-            with interrupt.installed():
-                while self.step < cfg.iterations:
-                    started = time.perf_counter()
-                    loss, step_psnr = self.train_step()
-                    self.train_seconds += time.perf_counter() - started
-                    self._record(loss, step_psnr, log_every)
-                    bar.update(1)
-                    if self.step % 10 == 0 or self.step == cfg.iterations:
-                        last = self.history[-1] if self.history else {"loss": loss, "psnr": step_psnr}
-                        bar.set_postfix(loss=f"{last['loss']:.4f}", psnr=f"{last['psnr']:.2f}", n=len(self), refresh=False)
-                    try:
-                        if on_step is not None:
-                            on_step(self.step)
-                    except KeyboardInterrupt:
-                        interrupt.requested = True
-                    if interrupt.requested:
-                        if checkpoint_path is not None:
-                            self.save_checkpoint(checkpoint_path)
-                            tqdm.write(f"checkpoint at iteration {self.step} written to {checkpoint_path}; "
-                                       "continue with --resume")
-                        raise KeyboardInterrupt
-                    if checkpoint_path is not None and cfg.checkpoint_every > 0 and self.step % cfg.checkpoint_every == 0 \
-                            and self.step < cfg.iterations:
-                        self.save_checkpoint(checkpoint_path)
-        finally:
-            bar.close()
+        """Train up to `cfg.iterations` (`sadgs.training.run_training`: on Ctrl-C, or KeyboardInterrupt from
+        `on_step`, a checkpoint of the last completed iteration, then KeyboardInterrupt)."""
+        run_training(self, desc="geometry", total=self.cfg.iterations, checkpoint_path=checkpoint_path,
+                     checkpoint_every=self.cfg.checkpoint_every, on_step=on_step, progress=progress)
 
-    def _record(self, loss: float, step_psnr: float, log_every: int) -> None:
+    def _record(self, loss: float, step_psnr: float) -> None:
+        """Average the per-iteration figures over windows of about 1/300 of the run, for the metrics."""
+        log_every = max(1, self.cfg.iterations // 300)
         self._window.append((loss, step_psnr))
         if self.step % log_every == 0 or self.step == self.cfg.iterations:
             losses, psnrs = zip(*self._window)

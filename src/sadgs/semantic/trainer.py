@@ -9,9 +9,8 @@ consensus anchors. The per-view baseline uses its own targets and no GSFL.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +24,7 @@ from sadgs.semantic.data import SemanticData
 from sadgs.semantic.gsfl import GeoSemanticFeedback
 from sadgs.semantic.head import ProjectionHead
 from sadgs.semantic.loss import sad_loss
+from sadgs.training import StepHook, run_training
 
 CHECKPOINT_VERSION = 2
 
@@ -69,7 +69,39 @@ class TrainingState:
             self.order = [int(i) for i in self.rng.permutation(len(self.data.views))]
         return self.order.pop()
 
-    def save(self, path: Path) -> None:
+    def iteration(self) -> None:
+        """Iteration `step`: render a view's features and depth, φ at its foreground, GSFL's targets, one Adam
+        step on {f_i} and φ."""
+        data, scfg = self.data, self.scfg
+        view_index = self.next_view()
+        view = data.views[view_index]
+        rendered, depth = data.render(view, self.features)
+        projected = self.head(rendered[view.foreground])
+        if self.feedback is not None:
+            targets = self.feedback(self.step, view_index, projected, view.labels, depth, view.foreground, view.true_ids).targets
+        elif data.per_view_targets is not None:
+            targets = data.per_view_targets[view_index][view.labels]
+        else:
+            targets = data.initial_anchors[view.labels]
+        loss = sad_loss(projected, targets)
+        if data.background_target is not None and view.background.numel():
+            pick = torch.randint(view.background.numel(), (scfg.background_samples,), device=data.device)
+            projected_bg = self.head(rendered[view.background[pick]])
+            loss = loss + scfg.background_weight * sad_loss(projected_bg, data.background_target.expand_as(projected_bg))
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.loss_rows.append((self.step, view_index, float(loss.detach())))
+        self.step += 1
+
+    def postfix(self) -> dict[str, str]:
+        shown = {"loss": f"{self.loss_rows[-1][2]:.4f}"}
+        if self.feedback is not None and self.feedback.rows:
+            row = self.feedback.rows[-1]
+            shown.update(C=f"{row[4]:.3f}", upd=f"{row[5]:.4f}")
+        return shown
+
+    def save_checkpoint(self, path: Path) -> None:
         state = {
             "version": CHECKPOINT_VERSION,
             "semantic": to_dict(self.scfg),
@@ -111,7 +143,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise input_error(path, "no checkpoint to resume from", "run without --resume to start afresh")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=False)
+        data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged file
         raise input_error(path, f"corrupt checkpoint ({type(exc).__name__})", "delete it and rerun without --resume") from None
     if not isinstance(data, dict) or data.get("version") != CHECKPOINT_VERSION:
@@ -128,14 +160,11 @@ class SemanticTrainer:
         self.data = SemanticData(run, cfg, runtime)
         self.gsfl_on = self.scfg.gsfl.enabled and self.scfg.targets == "anchor"
 
-    def train(
-        self, checkpoint: dict[str, Any] | None = None, on_step: Callable[[int], None] | None = None, progress: bool = True
-    ) -> dict[str, Any]:
+    def train(self, checkpoint: dict[str, Any] | None = None, on_step: StepHook | None = None,
+              progress: bool = True) -> dict[str, Any]:
         """Train from scratch, or from a checkpoint's contents; `on_step(step)` runs after each iteration
         (a KeyboardInterrupt raised there behaves like Ctrl-C: checkpoint, then propagate). Returns the
         metrics of `outputs.write_outputs`."""
-        from tqdm import tqdm
-
         from sadgs.semantic.outputs import write_outputs
 
         scfg = self.scfg
@@ -144,54 +173,7 @@ class SemanticTrainer:
         state = TrainingState(self.data, scfg, self.gsfl_on)
         if checkpoint is not None:
             state.restore(checkpoint, checkpoint_path)
-        bar = tqdm(
-            total=scfg.iterations, initial=state.step, desc="semantic", dynamic_ncols=True, mininterval=0.5, disable=not progress
-        )
-        started = time.perf_counter()
-        try:
-            while state.step < scfg.iterations:
-                self._iteration(state)
-                state.step += 1
-                if on_step is not None:
-                    on_step(state.step)
-                postfix = {"loss": f"{state.loss_rows[-1][2]:.4f}"}
-                if state.feedback is not None and state.feedback.rows:
-                    row = state.feedback.rows[-1]
-                    postfix.update(C=f"{row[4]:.3f}", upd=f"{row[5]:.4f}")
-                bar.set_postfix(postfix, refresh=False)
-                bar.update(1)
-                if scfg.checkpoint_every and state.step % scfg.checkpoint_every == 0 and state.step < scfg.iterations:
-                    state.train_seconds += time.perf_counter() - started
-                    started = time.perf_counter()
-                    state.save(checkpoint_path)
-        except KeyboardInterrupt:
-            state.train_seconds += time.perf_counter() - started
-            bar.close()
-            state.save(checkpoint_path)
-            raise
-        bar.close()
-        state.train_seconds += time.perf_counter() - started
-        state.save(checkpoint_path)
+        run_training(state, desc="semantic", total=scfg.iterations, checkpoint_path=checkpoint_path,
+                     checkpoint_every=scfg.checkpoint_every, on_step=on_step, progress=progress)
+        state.save_checkpoint(checkpoint_path)
         return write_outputs(self.data, state, out_dir)
-
-    def _iteration(self, state: TrainingState) -> None:
-        data = self.data
-        view_index = state.next_view()
-        view = data.views[view_index]
-        rendered, depth = data.render(view, state.features)
-        projected = state.head(rendered[view.foreground])
-        if state.feedback is not None:
-            targets = state.feedback(state.step, view_index, projected, view.labels, depth, view.foreground, view.true_ids).targets
-        elif data.per_view_targets is not None:
-            targets = data.per_view_targets[view_index][view.labels]
-        else:
-            targets = data.initial_anchors[view.labels]
-        loss = sad_loss(projected, targets)
-        if data.background_target is not None and view.background.numel():
-            pick = torch.randint(view.background.numel(), (self.scfg.background_samples,), device=data.device)
-            projected_bg = state.head(rendered[view.background[pick]])
-            loss = loss + self.scfg.background_weight * sad_loss(projected_bg, data.background_target.expand_as(projected_bg))
-        state.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        state.optimizer.step()
-        state.loss_rows.append((state.step, view_index, float(loss.detach())))
