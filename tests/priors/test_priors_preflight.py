@@ -399,3 +399,45 @@ def test_openclip_checkpoint_file_is_found_without_loading_it(capture, tmp_path)
     weights = tmp_path / "clip.pt"
     weights.write_bytes(b"")  # preflight only locates the file: loading it is the stage's work
     preflight(capture, text_encoder=f"openclip:ViT-B-16/{weights}")
+
+
+SHADOW_SAM2 = {
+    "__init__.py": "",
+    "build_sam.py": "def build_sam2(*a, **k): pass\ndef build_sam2_video_predictor(*a, **k): pass\n",
+    "automatic_mask_generator.py": "class SAM2AutomaticMaskGenerator: pass\n",
+    "utils/__init__.py": "",
+    "utils/transforms.py": "import torch\nclass SAM2Transforms(torch.nn.Module): pass\n",
+    "sam2_image_predictor.py": (
+        "import torch\n"
+        "class SAM2ImagePredictor:\n"
+        "    def __init__(self, model, **kwargs):\n"
+        "        self._transforms = torch.jit.script(torch.nn.Identity())\n"
+    ),
+}
+"""A sam2 whose predictor scripts its transforms itself (not through the SAM2Transforms that sadgs builds
+eagerly): on a torch without `torch.jit.script` it cannot run, as sam2 1.1.0 could not before sadgs built
+its transforms."""
+
+
+@pytest.mark.skipif(hasattr(torch.jit, "script"), reason="this torch still has torch.jit.script")
+def test_run_refuses_a_sam2_that_cannot_run_on_this_torch_before_geometry(capture, tiny_sam2_checkpoint, tmp_path):
+    import importlib.metadata
+    import os
+    import subprocess
+    import sys
+
+    shadow = tmp_path / "shadow" / "sam2"
+    (shadow / "utils").mkdir(parents=True)
+    for name, text in SHADOW_SAM2.items():
+        (shadow / name).write_text(text)
+    run = tmp_path / "run"
+    done = subprocess.run(
+        [str(Path(sys.executable).parent / "sadgs"), "run", str(capture), "--out", str(run), "--preset", "demo",
+         "--priors.masks", f"sam2:{tiny_sam2_checkpoint},{TINY_SAM2_CONFIG}"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(shadow.parent)})
+    assert done.returncode == 2, done.stderr[-2000:]
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert f"sam2 {importlib.metadata.version('sam2')} does not run on torch {torch.__version__}" in lines[0]
+    assert "torch.jit" in lines[0] and "constraints.txt" in lines[0]
+    assert not (run / "geometry").exists()

@@ -80,3 +80,26 @@ def test_stage_tracks_a_small_scene_with_random_sam2(tiny_sam2_checkpoint, tmp_p
     assert maps[0].max() >= 1 and stats["events"]["new"] >= 1
     ids = sorted({int(v) for m in maps for v in np.unique(m) if v})
     assert ids == list(range(1, len(ids) + 1))
+
+
+def test_sam2_input_transforms_run_eagerly_and_the_class_is_put_back(tiny_sam2_checkpoint):
+    """sam2 1.1.0 scripts its transforms with torch.jit.script (gone in torch 2.16); ours are the same
+    resize and ImageNet normalisation, run eagerly, and sam2's own class is back once the predictor exists."""
+    import sam2.sam2_image_predictor as predictor_module
+    from sam2.sam2_image_predictor import SAM2ImagePredictor
+    from torchvision.transforms import functional as TF
+
+    from sadgs.priors.masks import eager_sam2_transforms
+
+    model = build_sam2_model(tiny_sam2_checkpoint, TINY, "cpu", image_size=SIZE)
+    original = predictor_module.SAM2Transforms
+    with eager_sam2_transforms():
+        predictor = SAM2ImagePredictor(model)
+    assert predictor_module.SAM2Transforms is original
+    image = (np.random.default_rng(0).random((40, 60, 3)) * 255).astype(np.uint8)
+    got = predictor._transforms(image)
+    resized = TF.resize(TF.to_tensor(image), [SIZE, SIZE], antialias=True)
+    expected = TF.normalize(resized, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225])
+    assert got.shape == (3, SIZE, SIZE) and torch.allclose(got, expected, atol=1e-6)
+    if hasattr(torch.jit, "script"):  # where sam2's scripted transforms still build, both agree
+        assert torch.allclose(original(SIZE, 0.0)(image), got, atol=1e-6)

@@ -16,9 +16,10 @@ import importlib.util
 import math
 import pickle
 import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Iterator, Protocol
 
 import numpy as np
 
@@ -297,10 +298,73 @@ def build_sam2_model(
         raise input_error(checkpoint, f"does not match SAM2 config {config} ({_first_line(exc)})", "pass the matching config") from None
 
 
+@contextmanager
+def eager_sam2_transforms() -> Iterator[None]:
+    """While sam2 builds an image predictor, give it its input transforms run eagerly.
+
+    sam2 1.1.0's `SAM2Transforms` wraps its resize and normalisation in `torch.jit.script`, which torch 2.16
+    removed (AttributeError). The eager module computes the same numbers on every torch; only the predictor
+    module's reference to the class is swapped, for the duration of the block, and put back after it."""
+    import sam2.sam2_image_predictor as predictor_module
+    import torch.nn as nn
+    from sam2.utils.transforms import SAM2Transforms
+    from torchvision.transforms import Normalize, Resize, ToTensor
+
+    class EagerSAM2Transforms(SAM2Transforms):
+        def __init__(self, resolution: int, mask_threshold: float, max_hole_area: float = 0.0,
+                     max_sprinkle_area: float = 0.0) -> None:
+            nn.Module.__init__(self)  # SAM2Transforms.__init__ would script the pipeline below
+            self.resolution = resolution
+            self.mask_threshold = mask_threshold
+            self.max_hole_area = max_hole_area
+            self.max_sprinkle_area = max_sprinkle_area
+            self.mean = [0.485, 0.456, 0.406]  # ImageNet statistics, as SAM2 was trained
+            self.std = [0.229, 0.224, 0.225]
+            self.to_tensor = ToTensor()
+            self.transforms = nn.Sequential(Resize((resolution, resolution)), Normalize(self.mean, self.std))
+
+    original = getattr(predictor_module, "SAM2Transforms", None)
+    if original is None:  # a sam2 whose predictor builds its transforms some other way: nothing to swap
+        yield
+        return
+    predictor_module.SAM2Transforms = EagerSAM2Transforms
+    try:
+        yield
+    finally:
+        predictor_module.SAM2Transforms = original
+
+
+def check_sam2_route() -> None:
+    """Build the torch-dependent parts of sam2's image predictor (its input transforms, on an 8-px image)
+    without a model, so that a sam2 that cannot run on the installed torch is one line naming both versions
+    before any stage starts, not a traceback after geometry has trained."""
+    import importlib.metadata
+    import types
+
+    import torch
+
+    _sam2_package()
+    try:
+        from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator  # noqa: F401  (what the route calls)
+        from sam2.build_sam import build_sam2, build_sam2_video_predictor  # noqa: F401
+        from sam2.sam2_image_predictor import SAM2ImagePredictor
+
+        with eager_sam2_transforms():
+            predictor = SAM2ImagePredictor(types.SimpleNamespace(image_size=64))
+        predictor._transforms(np.zeros((8, 8, 3), dtype=np.uint8))
+    except Exception as exc:  # any failure here is a version mismatch: the route has no input yet
+        raise SadgsError(
+            f"sam2 {importlib.metadata.version('sam2')} does not run on torch {torch.__version__} ({_first_line(exc)}); "
+            "install the versions sadgs was tested with (pip install -c constraints.txt, from the sadgs repository) "
+            "or pass --priors.masks import-deva:<dir> / import-gg:<dir>"
+        ) from None
+
+
 def sam2_generator(model, cfg: PriorsConfig) -> AmgGenerator:
     from sam2.automatic_mask_generator import SAM2AutomaticMaskGenerator
 
-    amg = SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg))
+    with eager_sam2_transforms():
+        amg = SAM2AutomaticMaskGenerator(model, **_amg_kwargs(cfg))
     # SAM2ImagePredictor hard-codes the feature sizes of a 1024-px input; derive them from the model's size
     side = model.image_size // 4
     amg.predictor._bb_feat_sizes = [(side, side), (side // 2, side // 2), (side // 4, side // 4)]

@@ -3,7 +3,8 @@
 `sadgs run` calls `preflight_priors` before geometry trains, and `run_priors` calls it first thing, so a
 wrong spec, a missing or corrupt checkpoint, a descriptions file that does not fit the masks or a VLM
 server that is down fails in seconds, not after the geometry stage. Everything here reads headers, file
-lists and small files only: no model is built and no tensor of a checkpoint is read.
+lists and small files only: no model is built and no tensor of a checkpoint is read (SAM2's input transforms,
+which depend on the installed torch, are built once on an 8-px image).
 
 `auto` specs (the defaults) take what the capture brings: Gaussian Grouping's `object_mask/` or DEVA's
 `Annotations/` as tracks, `descriptions.json` as descriptions; without them the error says what to pass.
@@ -22,6 +23,7 @@ from sadgs.priors.formats import read_descriptions
 from sadgs.priors.masks import (
     MaskSpec,
     check_sam2_checkpoint,
+    check_sam2_route,
     check_sam_checkpoint,
     parse_mask_spec,
     sam2_config_for,
@@ -112,10 +114,12 @@ def preflight_priors(cfg: PriorsConfig, scene: Scene, text_encoder: TextEncoderC
     video_checkpoint = cfg.video_checkpoint
     mask_ids: set[int] | None = None
     if masks.kind == "sam2":
+        check_sam2_route()
         masks = dataclasses.replace(masks, config=check_sam2_checkpoint(masks.path, masks.config))
     elif masks.kind == "sam":
         check_sam_checkpoint(masks.path)
         if video_checkpoint:
+            check_sam2_route()
             path, _, config = video_checkpoint.partition(",")
             video_checkpoint = f"{path},{check_sam2_checkpoint(Path(path), config or None)}"
     else:
