@@ -24,6 +24,8 @@ from PIL import Image
 
 pytest.importorskip("sam2")
 
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
+
 SADGS = Path(sys.executable).with_name("sadgs")
 DOWNSCALE = ["--data.downscale", "32"]  # of the full 4032×3024: fern ships images_8, resized to 126×94
 SMALL = [
@@ -327,19 +329,21 @@ def test_query_on_an_unfinished_semantic_stage(run_copy):
 
 
 def _interrupt_when(command: list[object], ready, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Start the command, send Ctrl-C (SIGINT) once `ready()` holds, return how it ended."""
+    """Start the command, send Ctrl-C (SIGINT) once `ready()` holds, return how it ended. `ready` must name a
+    point with work still left that the command cannot finish on its own (a request it waits on, a loop far
+    longer than the test), so the verdict does not depend on the machine's speed."""
     process = subprocess.Popen([str(SADGS), *map(str, command)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + timeout
     while not ready() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(1.0)  # into the stage's work
-    if process.poll() is not None:
+    if process.poll() is not None or not ready():
+        process.kill()
         stdout, stderr = process.communicate()
-        raise AssertionError(f"the command ended before it could be interrupted: {stderr[-2000:]}")
+        raise AssertionError(f"the command did not reach the point to interrupt: {stderr[-2000:]}")
     for _ in range(5):  # as a user does: Python drops an interrupt that lands in an object's __del__
         process.send_signal(signal.SIGINT)
         try:
-            stdout, stderr = process.communicate(timeout=2)
+            stdout, stderr = process.communicate(timeout=5)
             break
         except subprocess.TimeoutExpired:
             continue
@@ -348,13 +352,65 @@ def _interrupt_when(command: list[object], ready, timeout: float = 300) -> subpr
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
+class HeldVLM:
+    """An OpenAI-compatible VLM on the loopback that holds its first chat request until `release()`: while it
+    waits, the priors stage is running with its descriptions still to come."""
+
+    def __init__(self) -> None:
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        self.asked, self.released = threading.Event(), threading.Event()
+        vlm = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def _json(self, payload: dict) -> None:
+                data = json.dumps(payload).encode()
+                self.send_response(200)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def do_GET(self):
+                self._json({"object": "list", "data": [{"id": "m", "object": "model"}]})
+
+            def do_POST(self):
+                self.rfile.read(int(self.headers["Content-Length"]))
+                vlm.asked.set()
+                vlm.released.wait(timeout=300)
+                self._json({"choices": [{"message": {"role": "assistant", "content": "a green fern"}}]})
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self) -> "HeldVLM":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.released.set()
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
 @pytest.mark.shared
 def test_ctrl_c_during_priors_then_rerun_continues(run_copy, fern, inputs):
-    command = ["priors", fern, "--out", run_copy, *priors_flags(inputs)]
-    result = _interrupt_when(command, lambda: stage_status(run_copy, "priors") == "running")
-    assert result.returncode == 130, result.stderr[-3000:]
-    assert stage_status(run_copy, "priors") == "interrupted"
-    again = sadgs(*command)
+    """Ctrl-C while the priors stage waits for the VLM's first answer (its masks tracked, every description
+    still to come); the rerun, with the VLM answering, completes the stage."""
+    with HeldVLM() as vlm:
+        command = ["priors", fern, "--out", run_copy, "--priors.masks", f"sam2:{inputs['checkpoint']}", *SAM2_FLAGS,
+                   "--priors.describer", f"openai:{vlm.url}", "--priors.vlm-model", "m", "--priors.views-per-track", "1"]
+        result = _interrupt_when(command, vlm.asked.is_set)
+        assert result.returncode == 130, result.stderr[-3000:]
+        assert stage_status(run_copy, "priors") == "interrupted"
+        vlm.released.set()
+        again = sadgs(*command)
     assert again.returncode == 0, again.stderr[-3000:]
     assert stage_status(run_copy, "priors") == "complete"
     assert stage_status(run_copy, "geometry") == "complete"
@@ -362,13 +418,16 @@ def test_ctrl_c_during_priors_then_rerun_continues(run_copy, fern, inputs):
 
 @pytest.mark.shared
 def test_ctrl_c_during_eval_then_rerun_completes(run_copy, tmp_path):
+    """Ctrl-C once the evaluation stage runs a decoding sweep over 2000 temperatures (far more work than the
+    test waits for); the rerun without the sweep completes."""
     from sadgs.evaluation.labels import label_object, write_lerf_label
 
-    labels = tmp_path / "big_labels"  # large frames, so that the evaluation lasts long enough to interrupt
-    for frame in range(1, 21):
+    labels = tmp_path / "labels"
+    for frame in range(1, 6):
         write_lerf_label(labels / f"frame_{frame:05d}.json", f"frame_{frame:05d}.jpg", 756, 1008,
                          [label_object("fern", [[100, 100], [900, 100], [900, 700]], [100, 100, 900, 700])])
-    result = _interrupt_when(["eval", run_copy, "--labels", labels],
+    temperatures = [f"{t:.5f}" for t in np.geomspace(0.01, 10.0, 2000)]
+    result = _interrupt_when(["eval", run_copy, "--labels", labels, "--sweep", "--sweep-grid.temperatures", *temperatures],
                              lambda: stage_status(run_copy, "eval-lerf-ovs") == "running")
     assert result.returncode == 130, result.stderr[-3000:]
     assert stage_status(run_copy, "eval-lerf-ovs") == "interrupted"

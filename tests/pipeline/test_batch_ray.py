@@ -25,6 +25,8 @@ from batch_scenes import TINY_ITERATIONS, tiny_scene, write_tiny_spec  # noqa: E
 
 pytest.importorskip("ray")
 
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
+
 SADGS = str(Path(sys.executable).parent / "sadgs")
 METRICS = ("miou", "loc_acc", "psnr")
 
@@ -116,8 +118,12 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 600.0) -> None:
         time.sleep(0.05)
 
 
-LONG_GEOMETRY = {"geometry": {"iterations": 150, "checkpoint_every": 5}, "semantic": {"iterations": 10}}
-"""Long enough (seconds) to kill the scene's process while geometry trains, after its first checkpoint."""
+LONG_GEOMETRY = {"geometry": {"iterations": 600, "checkpoint_every": 5}, "semantic": {"iterations": 10}}
+"""The killed worker's scene: it is killed at its first checkpoint (595 iterations still to go), its retry
+finishes the run."""
+ENDLESS_GEOMETRY = {"geometry": {"iterations": 10_000_000, "checkpoint_every": 5}, "semantic": {"iterations": 10}}
+"""The Ctrl-C test's scene: far more iterations than the test ever waits for, so every interrupt lands with
+work left, however fast the machine."""
 
 
 def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(scenes, tmp_path):
@@ -138,7 +144,7 @@ def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(scenes, tmp_
     second = log.read_text().split("attempt 2, pid ")[1]
     assert "sadgs run: [1/4] geometry: resuming" in second and "[4/4] eval-lerf-ovs: done" in second
     manifest_stages = json.loads((out / "k" / "manifest.json").read_text())["stages"]
-    assert manifest_stages["geometry"]["metrics"]["iterations"] == 150
+    assert manifest_stages["geometry"]["metrics"]["iterations"] == LONG_GEOMETRY["geometry"]["iterations"]
 
 
 def interrupt(proc: subprocess.Popen) -> str:
@@ -154,14 +160,17 @@ def interrupt(proc: subprocess.Popen) -> str:
 
 def test_ctrl_c_stops_cleanly_and_a_rerun_continues(scenes, tmp_path):
     """Ctrl-C on `sadgs batch --ray local` kills the scene's worker, leaves its stage resumable and exits 130;
-    the batch rerun without Ray resumes the scene, is interrupted in turn (the stage is marked interrupted),
-    and the next rerun completes it."""
-    manifest = write_manifest(tmp_path / "batch.yaml", [{"name": "k", "data": str(scenes[1]), "overrides": LONG_GEOMETRY}])
+    the batch rerun without Ray resumes the scene from that checkpoint and is interrupted in turn (the stage is
+    marked interrupted, its checkpoint written at the interrupt); the next rerun resumes from that one."""
+    import torch
+
+    manifest = write_manifest(tmp_path / "batch.yaml", [{"name": "k", "data": str(scenes[1]), "overrides": ENDLESS_GEOMETRY}])
     out = tmp_path / "out"
     log = out / "k.log"
+    checkpoint = out / "k" / "geometry" / "checkpoint.pt"
     command = [SADGS, "batch", str(manifest), "--out", str(out)]
     proc = subprocess.Popen([*command, "--ray", "local"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for(lambda: (out / "k" / "geometry" / "checkpoint.pt").is_file() and log.is_file(), proc)
+    wait_for(lambda: checkpoint.is_file() and log.is_file(), proc)
     pid = int(re.search(r"attempt 1, pid (\d+)", log.read_text()).group(1))
     stderr = interrupt(proc)
     assert proc.returncode == 130, stderr
@@ -175,15 +184,21 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_continues(scenes, tmp_path):
     def geometry() -> dict:
         return json.loads((out / "k" / "manifest.json").read_text())["stages"]["geometry"]
 
+    def step() -> int:
+        return int(torch.load(checkpoint, weights_only=True)["step"])
+
     killed = geometry()
     assert killed["status"] == "running"  # as a killed process leaves it: resumable from its checkpoint
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for(lambda: "geometry: resuming" in log.read_text() and geometry()["started"] != killed["started"], proc)
-    stderr = interrupt(proc)
-    assert proc.returncode == 130, stderr
-    assert summary(out)["scenes"]["k"]["status"] == "interrupted" and geometry()["status"] == "interrupted"
-
-    again = sadgs(*command[1:])
-    assert again.returncode == 0, again.stderr
-    assert summary(out)["scenes"]["k"]["status"] == "complete"
-    assert "sadgs run: [1/4] geometry: resuming" in log.read_text().split("attempt 1, pid ")[-1]
+    killed_at = step()
+    for attempt in ("second", "third"):
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        before = geometry()["started"]
+        wait_for(lambda: geometry()["started"] != before and geometry()["status"] == "running", proc)
+        wait_for(lambda: step() > killed_at, proc)  # it resumed, and trained past where it was stopped
+        stderr = interrupt(proc)
+        assert proc.returncode == 130, (attempt, stderr)
+        assert summary(out)["scenes"]["k"]["status"] == "interrupted" and geometry()["status"] == "interrupted"
+        runs = log.read_text().split("sadgs run: [1/4] geometry: ")
+        assert runs[-1].startswith("resuming"), (attempt, runs[-1][:200])
+        assert step() > killed_at
+        killed_at = step()
