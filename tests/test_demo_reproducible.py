@@ -8,7 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
+
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
 
 SADGS = Path(sys.executable).with_name("sadgs")
 

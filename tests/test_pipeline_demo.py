@@ -20,6 +20,8 @@ from sadgs.pipeline.bench import bench_table, run_bench, variant_folder
 from sadgs.pipeline.demo import run_demo
 from sadgs.runs import RunFolder
 
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
+
 ITERATIONS = 10
 
 

@@ -15,6 +15,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from batch_scenes import write_tiny_spec  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
+
 SADGS = str(Path(sys.executable).parent / "sadgs")
 TINY = ("--seeds", "2", "--failures", "bleeding", "--runtime.threads", "1", "--geometry.iterations", "10",
         "--semantic.iterations", "10")

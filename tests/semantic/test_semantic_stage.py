@@ -101,6 +101,7 @@ TINY_FLAGS = ("--runtime.device", "cpu", "--runtime.backend", "torch", "--semant
 """`tiny_config(40)` as a user types it."""
 
 
+@pytest.mark.slow
 def test_ctrl_c_inside_an_iteration_then_resume_gives_the_uninterrupted_outputs(tiny_run, tmp_path, minilm):
     """A real SIGINT lands while iteration 19 renders (its view already taken from the order, GSFL, the EMA and
     Adam still to run). The run finishes that iteration, checkpoints after it and exits 130; `sadgs semantic

@@ -22,6 +22,8 @@ from sadgs.viewer.app import start_viewer
 from sadgs.viewer.cameras import browser_camera, project
 from sadgs.viewer.splats import to_uint8
 
+pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
+
 QUERY = DEMO_QUERIES[0]
 SWIFTSHADER = ("--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 """Software WebGL: headless Chromium on a machine without a GPU draws through SwiftShader."""
