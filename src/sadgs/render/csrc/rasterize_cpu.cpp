@@ -23,6 +23,7 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -416,6 +417,7 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
     const bool private_copies = threads > 1 && int64_t(threads - 1) * copy_bytes <= kMaxPrivateGradientBytes;
     std::vector<std::vector<scalar_t>> copies(private_copies ? threads - 1 : 0);
     std::vector<std::vector<int64_t>> schedule;  // the deterministic backward's jobs per thread
+    std::atomic<int64_t> next_job{0};             // the dynamic backward's next tile
 #pragma omp parallel num_threads(threads)
     {
         const int thread = omp_get_thread_num();
@@ -436,7 +438,24 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
         alignas(64) int32_t geometric[kChunk];
         alignas(64) scalar_t lane_gmx[kChunk], lane_gmy[kChunk], lane_ga[kChunk], lane_gb[kChunk], lane_gc[kChunk],
             lane_go[kChunk];
-        auto backward_tile = [&](int64_t job) {
+        // One loop over this thread's tiles with the tile's work written inline: with the work in a lambda called
+        // by both schedules, which reaches every buffer above through its closure, the backward at 256²/50k/17
+        // took 88-120 ms instead of 30-34 ms (benchmarks/rasterize.py, 2 threads).
+        if (deterministic) {
+#pragma omp single
+            schedule = static_schedule(work, n_jobs, omp_get_num_threads());
+        }
+        const std::vector<int64_t>* own_jobs = deterministic ? &schedule[thread] : nullptr;
+        size_t own_next = 0;
+        for (;;) {
+            int64_t job;
+            if (own_jobs != nullptr) {  // deterministic: this thread's fixed list
+                if (own_next == own_jobs->size()) break;
+                job = (*own_jobs)[own_next++];
+            } else {  // dynamic: the next tile nobody has taken
+                job = next_job.fetch_add(1, std::memory_order_relaxed);
+                if (job >= n_jobs) break;
+            }
             const int64_t c = job / n_tiles, t = job % n_tiles;
             const int64_t x0 = (t % grid.tiles_x) * kTile, y0 = (t / grid.tiles_x) * kTile;
             const int64_t x1 = std::min(x0 + kTile, grid.width), y1 = std::min(y0 + kTile, grid.height);
@@ -561,14 +580,6 @@ void backward_impl(const scalar_t* mean, const scalar_t* conic, const scalar_t* 
                     sink.add(sink.value + i * D + d, sum);
                 }
             }
-        };
-        if (deterministic) {
-#pragma omp single
-            schedule = static_schedule(work, n_jobs, omp_get_num_threads());
-            for (const int64_t job : schedule[thread]) backward_tile(job);
-        } else {
-#pragma omp for schedule(dynamic, 1)
-            for (int64_t job = 0; job < n_jobs; ++job) backward_tile(job);
         }
     }
     const int64_t CN = C * N;
