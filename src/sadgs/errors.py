@@ -17,3 +17,10 @@ def input_error(path: Path | str, problem: str, fix: str | None = None) -> Sadgs
     if fix:
         message += f" ({fix})"
     return SadgsError(message)
+
+
+def first_line(exc: BaseException, limit: int | None = None) -> str:
+    """The first non-blank line of an exception's message (its type's name when it has none), cut to `limit`
+    characters: what a one-line error quotes of a library's multi-line message."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[0] if lines else type(exc).__name__)[:limit]

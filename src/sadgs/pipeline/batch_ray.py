@@ -18,13 +18,8 @@ import os
 import sys
 from typing import Any
 
-from sadgs.errors import SadgsError
+from sadgs.errors import SadgsError, first_line
 from sadgs.pipeline.batch import Job, Task, run_task
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 CONNECT_TIMEOUT_S = 10.0
@@ -68,7 +63,7 @@ class RayExecutor:
             raise
         except Exception as exc:  # Ray raises ConnectionError, ValueError, RuntimeError or TimeoutError here
             raise SadgsError(f"--ray {address}: could not {'start Ray' if self.owns_cluster else 'join a Ray cluster'} "
-                             f"({_first_line(exc)}) (start a cluster with `ray start --head` and pass its address, "
+                             f"({first_line(exc)}) (start a cluster with `ray start --head` and pass its address, "
                              "or use --ray local)") from None
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         self.largest_cpus = max((n.get("Resources", {}).get("CPU", 0.0) for n in nodes), default=0.0)
@@ -112,7 +107,7 @@ class RayExecutor:
                 result = self.ray.get(ref)
             except self.ray.exceptions.RayError as exc:  # the worker died (killed, out of memory, node lost)
                 result = {"status": "failed", "retry": True,
-                          "error": f"its Ray worker died ({type(exc).__name__}: {_first_line(exc)})"}
+                          "error": f"its Ray worker died ({type(exc).__name__}: {first_line(exc)})"}
             finished.append((job, result))
         return finished
 

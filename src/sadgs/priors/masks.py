@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Protocol
 import numpy as np
 
 from sadgs.config import PriorsConfig
-from sadgs.errors import SadgsError, input_error
+from sadgs.errors import SadgsError, first_line, input_error
 
 if TYPE_CHECKING:
     import torch
@@ -184,11 +184,6 @@ class AmgGenerator:
         return _amg_records_to_arrays(records, image.shape[:2])
 
 
-def _first_line(exc: BaseException) -> str:
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    return (lines[0] if lines else type(exc).__name__)[:160]
-
-
 def sam2_config_for(checkpoint: Path) -> str:
     """The packaged SAM2 config that matches a release checkpoint's name (sam2.1_hiera_large.pt → ..._l.yaml)."""
     stem = checkpoint.stem
@@ -213,7 +208,7 @@ def read_checkpoint(path: Path, what: str) -> Any:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
     except (RuntimeError, OSError, EOFError, ValueError, KeyError, IndexError, pickle.UnpicklingError) as exc:
         raise input_error(
-            path, f"not a readable {what} checkpoint ({_first_line(exc)[:100]})", "the file is corrupt or truncated: download it again"
+            path, f"not a readable {what} checkpoint ({first_line(exc, 100)})", "the file is corrupt or truncated: download it again"
         ) from None
 
 
@@ -295,7 +290,7 @@ def build_sam2_model(
     try:
         return builder(config, str(checkpoint), device=str(device), hydra_overrides_extra=sam2_resolution_overrides(image_size))
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"does not match SAM2 config {config} ({_first_line(exc)})", "pass the matching config") from None
+        raise input_error(checkpoint, f"does not match SAM2 config {config} ({first_line(exc, 160)})", "pass the matching config") from None
 
 
 @contextmanager
@@ -354,7 +349,7 @@ def check_sam2_route() -> None:
         predictor._transforms(np.zeros((8, 8, 3), dtype=np.uint8))
     except Exception as exc:  # any failure here is a version mismatch: the route has no input yet
         raise SadgsError(
-            f"sam2 {importlib.metadata.version('sam2')} does not run on torch {torch.__version__} ({_first_line(exc)}); "
+            f"sam2 {importlib.metadata.version('sam2')} does not run on torch {torch.__version__} ({first_line(exc, 160)}); "
             "install the versions sadgs was tested with (pip install -c constraints.txt, from the sadgs repository) "
             "or pass --priors.masks import-deva:<dir> / import-gg:<dir>"
         ) from None
@@ -404,7 +399,7 @@ def build_sam_model(checkpoint: Path, device: torch.device | str):
     try:
         model = sam_model_registry[arch](checkpoint=str(checkpoint))
     except (RuntimeError, KeyError) as exc:
-        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({_first_line(exc)})") from None
+        raise input_error(checkpoint, f"not a SAM {arch} checkpoint ({first_line(exc, 160)})") from None
     return model.to(device).eval()
 
 

@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from sadgs.config import DataConfig
-from sadgs.errors import SadgsError, input_error
+from sadgs.errors import SadgsError, first_line, input_error
 from sadgs.scene.types import Camera, Scene
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -101,7 +101,7 @@ def image_size(path: Path) -> tuple[int, int]:
         with Image.open(path) as im:
             return im.size
     except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise input_error(path, f"not a readable image ({_first_line(exc)})", "re-export or remove it") from None
+        raise input_error(path, f"not a readable image ({first_line(exc)})", "re-export or remove it") from None
 
 
 def verify_image(path: Path) -> None:
@@ -112,12 +112,7 @@ def verify_image(path: Path) -> None:
         with Image.open(path) as im:
             im.verify()
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-        raise input_error(path, f"corrupt image ({_first_line(exc)})", "re-export or remove it") from None
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip() or type(exc).__name__
-    return text.splitlines()[0]
+        raise input_error(path, f"corrupt image ({first_line(exc)})", "re-export or remove it") from None
 
 
 def keep_view(path: Path, cfg: DataConfig) -> bool:
@@ -261,7 +256,7 @@ def load_image(camera: Camera) -> np.ndarray:
                 rgb = rgb.resize((camera.width, camera.height), Image.Resampling.LANCZOS)
             array = np.asarray(rgb, dtype=np.float32) / 255.0
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-        raise input_error(path, f"cannot decode image ({_first_line(exc)})", "re-export or remove it") from None
+        raise input_error(path, f"cannot decode image ({first_line(exc)})", "re-export or remove it") from None
     if camera.distortion is not None:
         array = undistort(array, camera.K, camera.distortion)
     return np.clip(array, 0.0, 1.0).astype(np.float32, copy=False)
