@@ -156,7 +156,12 @@ class RunFolder:
     # ---- config ------------------------------------------------------------------------------------
     def save_config(self, cfg: PipelineConfig) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        write_json(self.config_path, {"sadgs_version": __version__, "run_format": RUN_FORMAT, **to_dict(cfg)})
+        write_json(self.config_path, {**self._stamp(), **to_dict(cfg)})
+
+    @staticmethod
+    def _stamp() -> dict[str, Any]:
+        """What config.json records beside the config sections: which sadgs and run format made it."""
+        return {"sadgs_version": __version__, "run_format": RUN_FORMAT}
 
     def has_config(self) -> bool:
         return self.config_path.is_file()
@@ -182,7 +187,7 @@ class RunFolder:
             raise input_error(self.config_path, f"made by {made_by} (run format {recorded.get('run_format', 1)}), "
                               f"which this sadgs {__version__} (format {RUN_FORMAT}) does not read",
                               "rerun the capture into a new --out, or use the sadgs that made it")
-        settings = {k: v for k, v in recorded.items() if k not in ("sadgs_version", "run_format")}
+        settings = {k: v for k, v in recorded.items() if k not in self._stamp()}
         try:
             return build(PipelineConfig, settings)
         except SettingError as exc:
