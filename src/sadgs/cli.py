@@ -7,7 +7,7 @@ take their defaults from where the command starts:
   already holds a run) starts from the run's recorded `config.json`: `sadgs eval RUN` decodes with the
   temperature the run was made with. A flag that changes a recorded value is an override: one line says
   what changed and the run's manifest records it.
-- otherwise from the preset picked with `--preset paper|demo` (default `paper`, `demo` for `sadgs demo`).
+- otherwise from the preset picked with `--preset paper|offline|demo` (default `paper`, `demo` for `sadgs demo` and `sadgs bench`).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from sadgs.config import SECTION_NAMES, PipelineConfig
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sadgs.pipeline.demo:DemoCommand", "the embedded demo: synthetic scene → full pipeline → report.md"),
     "run": ("sadgs.pipeline.run:RunCommand", "run every stage on a scene (geometry → priors → semantic → queries → eval), resuming complete stages"),
+    "config": ("sadgs.pipeline.run:ConfigCommand", "print the resolved config (a preset's, or a run's recorded one) as JSON"),
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
     "synth": ("sadgs.synthetic.command:SynthCommand", "write a synthetic tabletop scene with ground truth and noisy priors"),
     "points": ("sadgs.geometry.points:PointsCommand", "triangulate sparse points from a capture's known poses (pycolmap) into RUN/points"),

@@ -1,7 +1,10 @@
-"""Typed configs for every stage, with the paper's defaults, and the presets `paper` and `demo`.
+"""Typed configs for every stage, with the paper's defaults, and the presets `paper`, `offline` and `demo`.
 
 This module is the only place where the paper's hyperparameters are written down. Every field can be
 overridden on the command line (tyro turns `GeometryConfig.iterations` into `--geometry.iterations`).
+The field defaults are the paper's, except the models, which default to what pip installs (the MiniLM text
+space, the capture's own tracks and descriptions); `paper_preset` names the paper's models. Where sadgs
+differs from the paper or fills a gap it leaves: docs/paper-deviations.md.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from sadgs.errors import input_error
 from sadgs.typed import SettingError, build
 
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
-PresetName = Literal["paper", "demo"]
+PresetName = Literal["paper", "offline", "demo"]
 ProtocolName = Literal["lerf-ovs", "lerf-ovs-v2", "mip360-gags", "3d-ovs", "3d-ovs-v2"]
 """The published protocols of `evaluation.protocols.PROTOCOLS`, spelled out so that `--protocol` lists them."""
 FrameSelection = Literal["all", "train", "test"]
@@ -150,9 +153,12 @@ class GeometryConfig:
 
 @dataclass
 class TextEncoderConfig:
-    """Text encoder: `minilm` (offline default), `openclip:<arch>/<pretrained or path>`, `hf-clip:<path>`."""
+    """The text space of the anchors and queries."""
 
     name: str = "minilm"
+    """`minilm` (384-d, installed by pip), `openclip:<arch>/<pretrained tag or checkpoint file>` (the paper's
+    CLIP is `openclip:ViT-B-16/laion2b_s34b_b88k`, 512-d), or `hf-clip:<model dir>`. Weights are read from
+    local files only."""
     batch_size: int = 64
 
 
@@ -161,8 +167,8 @@ class AnchorConfig:
     """Consensus anchors (paper §SAD)."""
 
     tau: float = 0.70
-    """Keep a description when cos(z, mean) > tau. Set for the default encoder (MiniLM) with
-    `benchmarks/anchor_tau.py` (see the README's "Where the defaults come from"); rerun it for another encoder."""
+    """Keep a description when cos(z, mean) > tau (the paper gives no value; 0.70 is MiniLM's: measure yours with
+    `benchmarks/anchor_tau.py`, see docs/paper-deviations.md)."""
     similarity_mark: float = 0.70
     """Anchor pairs above this cosine are marked in the ambiguity figure (the paper's 0.70)."""
 
@@ -173,14 +179,12 @@ class GSFLConfig:
 
     enabled: bool = True
     depth_term: Literal["absolute", "relative"] = "absolute"
-    """Geometric factor of C = (1+cos)/2 · g: `absolute` g = exp(−depth_lambda·|∇D|), the paper's, with |∇D| in
-    scene units per pixel (its meaning changes with the scene's scale); `relative` g = exp(−relative_depth_lambda·|∇D|/D),
-    the depth step per pixel as a fraction of the depth, the same for a scene at any scale."""
+    """Geometric factor of C = (1+cos)/2 · g: `absolute` g = exp(−depth_lambda·|∇D|), the paper's (|∇D| in scene
+    units per pixel); `relative` g = exp(−relative_depth_lambda·|∇D|/D), the same at any scene scale."""
     depth_lambda: float = 0.1
     """λ of the `absolute` term (the paper's 0.1)."""
     relative_depth_lambda: float = 0.55
-    """λ of the `relative` term: gives a typical depth edge of a COLMAP-scale capture the factor the paper's λ = 0.1
-    gives it (`benchmarks/gsfl_depth_scale.py` on bird: 0.1 · p99 |∇D| / p99 |∇D|/D = 0.1 · 1.13 / 0.205)."""
+    """λ of the `relative` term (`benchmarks/gsfl_depth_scale.py` on bird; docs/paper-deviations.md)."""
     warmup_fraction: float = 0.25
     """GSFL starts after this fraction of the semantic iterations (paper: 5000 of 20000)."""
     ramp_fraction: float = 0.5
@@ -189,8 +193,11 @@ class GSFLConfig:
     tau_conf_end: float = 0.65
     tau_acc: float = 0.60
     margin: float = 0.05
-    anchor_every: int = 500
-    """Anchor EMA period Δ_anc in iterations (paper: 500)."""
+    anchor_every_fraction: float = 0.025
+    """Anchor EMA period Δ_anc as a fraction of the semantic iterations (paper: 500 of 20000), so a run of
+    any length makes the paper's number of EMA updates."""
+    anchor_every: Optional[int] = None
+    """Δ_anc in iterations; set, it overrides `anchor_every_fraction`."""
     anchor_momentum: float = 0.999
     gate1: bool = True
     gate2: bool = True
@@ -353,7 +360,7 @@ class PriorsConfig:
     propagation has drifted onto something the detector does not see as an object."""
     reentry: bool = True
     """Give a re-detected object its old id back when it matches a retired track's last appearance by
-    IoU (`iou_merge`). DEVA starts a new id instead, which the paper names as a failure mode."""
+    IoU (`iou_merge`); DEVA starts a new id (docs/paper-deviations.md)."""
     video_jump_ratio: float = 5.0
     """The images are treated as not a video (and re-ordered along a nearest-neighbour chain of camera
     centres) when a step between consecutive camera centres in name order exceeds this many times the
@@ -406,14 +413,42 @@ class PipelineConfig:
     priors: PriorsConfig = field(default_factory=PriorsConfig)
 
 
+PAPER_TEXT_ENCODER = "openclip:ViT-B-16/laion2b_s34b_b88k"
+"""The paper's 512-d CLIP text space, the OpenCLIP ViT-B/16 that LangSplat uses."""
+PAPER_MASKS = "sam:sam_vit_h_4b8939.pth"
+"""SAM ViT-H's release checkpoint, looked up in the weights folder (`sadgs.weights`)."""
+PAPER_DESCRIBER = "qwen3-vl:Qwen3-VL-8B-Instruct"
+"""A Qwen3-VL model folder in the weights folder (the paper names no size: docs/paper-deviations.md)."""
+
+
 def paper_preset() -> PipelineConfig:
-    """The paper's settings: 30k geometry and 20k semantic iterations."""
-    return PipelineConfig()
+    """The paper's models and numbers: CLIP ViT-B/16 text space, SAM ViT-H masks, Qwen3-VL descriptions, 30k
+    geometry and 20k semantic iterations, and the field defaults above for everything else."""
+    cfg = PipelineConfig()
+    cfg.text_encoder = dataclasses.replace(cfg.text_encoder, name=PAPER_TEXT_ENCODER)
+    cfg.priors = dataclasses.replace(cfg.priors, masks=PAPER_MASKS, describer=PAPER_DESCRIBER)
+    return cfg
+
+
+MINILM_TEMPERATURE = 1.0
+"""T for the MiniLM text space, where CLIP's T = 0.1 saturates the relevancy (measured with `sadgs eval
+--sweep` on the demo's training views: docs/paper-deviations.md)."""
+MINILM_RELEVANCY_THRESHOLD = 0.6
+"""The mask threshold that goes with `MINILM_TEMPERATURE` (same source)."""
+
+
+def offline_preset() -> PipelineConfig:
+    """The paper's schedule with what pip installs: the MiniLM text space and its decoding values, and the
+    capture's own tracks and descriptions (or the `--priors` specs given), for real captures on a laptop."""
+    cfg = PipelineConfig(preset="offline")
+    cfg.decoding = dataclasses.replace(cfg.decoding, temperature=MINILM_TEMPERATURE)
+    cfg.query = dataclasses.replace(cfg.query, relevancy_threshold=MINILM_RELEVANCY_THRESHOLD)
+    return cfg
 
 
 def demo_preset() -> PipelineConfig:
     """Small, fast and deterministic, for the embedded 160×120 demo scene on a laptop CPU. Where each value
-    comes from: the README's "Where the defaults come from"."""
+    comes from: docs/paper-deviations.md."""
     cfg = PipelineConfig(preset="demo", runtime=RuntimeConfig(deterministic=True))
     cfg.geometry = dataclasses.replace(
         cfg.geometry,
@@ -435,15 +470,15 @@ def demo_preset() -> PipelineConfig:
         iterations=600,
         checkpoint_every=200,
         lr_features=1e-2,
-        gsfl=dataclasses.replace(cfg.semantic.gsfl, anchor_every=15, depth_term="relative"),
+        gsfl=dataclasses.replace(cfg.semantic.gsfl, depth_term="relative"),
         background_weight=1.0,
     )
-    cfg.decoding = dataclasses.replace(cfg.decoding, temperature=1.0)
-    cfg.query = dataclasses.replace(cfg.query, relevancy_threshold=0.6)
+    cfg.decoding = dataclasses.replace(cfg.decoding, temperature=MINILM_TEMPERATURE)
+    cfg.query = dataclasses.replace(cfg.query, relevancy_threshold=MINILM_RELEVANCY_THRESHOLD)
     return cfg
 
 
-PRESETS = {"paper": paper_preset, "demo": demo_preset}
+PRESETS = {"paper": paper_preset, "offline": offline_preset, "demo": demo_preset}
 
 
 def preset(name: str) -> PipelineConfig:

@@ -85,7 +85,7 @@ def test_ctrl_c_while_describing_leaves_the_stage_interrupted_and_a_rerun_contin
 def test_default_specs_take_the_captures_own_masks_and_descriptions(small_scene, tmp_path):
     write_descriptions(small_scene / "descriptions.json", {3: [{"view": "001.png", "text": "bird"}], 8: [{"view": "001.png", "text": "table"}]})
     run_dir = tmp_path / "run"
-    assert sadgs("priors", small_scene, "--out", run_dir) == 0
+    assert sadgs("priors", small_scene, "--preset", "offline", "--out", run_dir) == 0
     recorded = RunFolder(run_dir).load_config().priors
     assert recorded.masks == f"import-gg:{small_scene.resolve() / 'object_mask'}"
     assert recorded.describer == f"file:{small_scene.resolve() / 'descriptions.json'}"
@@ -93,14 +93,14 @@ def test_default_specs_take_the_captures_own_masks_and_descriptions(small_scene,
 
 def test_default_specs_on_a_capture_without_masks_or_descriptions_say_what_to_pass(tmp_path, capsys):
     bare = small_capture(tmp_path / "bare")
-    code = sadgs("priors", bare, "--out", tmp_path / "run")
+    code = sadgs("priors", bare, "--preset", "offline", "--out", tmp_path / "run")
     errors = error_lines(capsys.readouterr().err)
     assert code == 2 and len(errors) == 1
     assert "no descriptions.json in the capture" in errors[0] and "--priors.describer qwen3-vl:<model dir>" in errors[0]
     for mask in (bare / "object_mask").iterdir():
         mask.unlink()
     (bare / "object_mask").rmdir()
-    code = sadgs("priors", bare, "--out", tmp_path / "run")
+    code = sadgs("priors", bare, "--preset", "offline", "--out", tmp_path / "run")
     errors = error_lines(capsys.readouterr().err)
     assert code == 2 and len(errors) == 1 and str(bare.resolve()) in errors[0]
     assert "no tracked masks in the capture (object_mask/ or Annotations/)" in errors[0] and "--priors.masks sam2:<checkpoint.pt>" in errors[0]
@@ -109,7 +109,7 @@ def test_default_specs_on_a_capture_without_masks_or_descriptions_say_what_to_pa
 
 def test_missing_checkpoint_is_one_line_before_any_work(small_scene, tmp_path, capsys):
     write_descriptions(small_scene / "descriptions.json", {3: [{"view": "001.png", "text": "bird"}]})
-    code = sadgs("priors", small_scene, "--out", tmp_path / "run", "--priors.masks", "sam2:/nope/sam2.1_hiera_large.pt")
+    code = sadgs("priors", small_scene, "--preset", "offline", "--out", tmp_path / "run", "--priors.masks", "sam2:/nope/sam2.1_hiera_large.pt")
     errors = error_lines(capsys.readouterr().err)
     assert code == 2 and len(errors) == 1 and "/nope/sam2.1_hiera_large.pt" in errors[0] and "download" in errors[0]
     assert not (tmp_path / "run" / "manifest.json").exists()
@@ -124,7 +124,7 @@ def test_missing_checkpoint_is_one_line_before_any_work(small_scene, tmp_path, c
 def test_bare_specs_use_the_scene_folder(small_scene, tmp_path):
     write_descriptions(small_scene / "descriptions.json", {3: [{"view": "001.png", "text": "bird"}], 8: [{"view": "001.png", "text": "table"}]})
     run_dir = tmp_path / "run"
-    assert sadgs("priors", small_scene, "--out", run_dir, "--priors.masks", "import-gg", "--priors.describer", "file") == 0
+    assert sadgs("priors", small_scene, "--preset", "offline", "--out", run_dir, "--priors.masks", "import-gg", "--priors.describer", "file") == 0
     recorded = RunFolder(run_dir).load_config().priors
     assert recorded.masks == f"import-gg:{small_scene / 'object_mask'}"
     assert recorded.describer == f"file:{small_scene / 'descriptions.json'}"

@@ -136,7 +136,7 @@ def test_schedule_scales_with_the_iterations_and_handles_no_ramp():
     s = GSFLSchedule.from_config(GSFLConfig(), iterations=1000)
     assert (s.warmup, s.ramp) == (250, 500)
     assert s.tau_conf(500) == pytest.approx(0.575)
-    flat = GSFLSchedule(warmup=0, ramp=0, tau_start=0.5, tau_end=0.65)
+    flat = GSFLSchedule(warmup=0, ramp=0, tau_start=0.5, tau_end=0.65, iterations=10, anchor_every=1)
     assert flat.active(0) and flat.tau_conf(0) == pytest.approx(0.65)
 
 
@@ -252,3 +252,35 @@ def test_anchor_ema_state_round_trip():
     other.load_state_dict(ema.state_dict())
     assert other.counts.tolist() == [1, 3]
     torch.testing.assert_close(other.sums, ema.sums)
+
+
+def host_ema_reference(anchors, views, momentum):
+    """The EMA as it was computed before it moved onto the device: φ(F) copied to the host in float64."""
+    sums = torch.zeros(anchors.shape, dtype=torch.float64)
+    counts = torch.zeros(anchors.shape[0], dtype=torch.int64)
+    for projected, labels in views:
+        sums.index_add_(0, labels, projected.to(torch.float64))
+        counts += torch.bincount(labels, minlength=counts.numel())
+    seen = counts > 0
+    updated = anchors.clone()
+    mean = torch.nn.functional.normalize(sums[seen] / counts[seen].unsqueeze(1).to(torch.float64), dim=-1)
+    updated[seen] = torch.nn.functional.normalize(momentum * anchors[seen].to(torch.float64) + (1 - momentum) * mean,
+                                                  dim=-1).to(anchors.dtype)
+    return updated
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device"))])
+def test_anchor_ema_on_the_device_equals_the_host_computation(device):
+    generator = torch.Generator().manual_seed(3)
+    anchors = torch.nn.functional.normalize(torch.randn(5, 32, generator=generator), dim=-1)
+    views = [(torch.randn(200, 32, generator=generator), torch.randint(0, 4, (200,), generator=generator)) for _ in range(3)]
+    ema = AnchorEMA(5, 32, device)
+    for projected, labels in views:
+        ema.accumulate(projected.to(device), labels.to(device))
+    assert ema.sums.device.type == device and ema.counts.device.type == device
+    updated = ema.apply(anchors.to(device), momentum=0.9)
+    assert updated.device.type == device
+    expected = host_ema_reference(anchors, views, 0.9)
+    torch.testing.assert_close(updated.cpu(), expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(updated[4].cpu(), anchors[4], rtol=0, atol=0)  # label 4 never seen: unchanged

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -30,7 +31,7 @@ def tiny_config(iterations=60, **gsfl):
         cfg,
         iterations=iterations,
         checkpoint_every=25,
-        gsfl=dataclasses.replace(cfg.gsfl, anchor_every=10, **gsfl),
+        gsfl=dataclasses.replace(cfg.gsfl, **{"anchor_every": 10, **gsfl}),
     )
 
 
@@ -252,3 +253,13 @@ def test_relative_depth_term_trains_and_is_recorded(tiny_run):
     metrics = run_semantic(tiny_run, tiny_config(20, depth_term="relative"), TORCH, progress=False)
     assert metrics["gsfl_depth_term"] == "relative"
     assert RunFolder(tiny_run).load_config().semantic.gsfl.depth_term == "relative"
+
+
+@pytest.mark.parametrize(("gsfl", "message"), [
+    ({"anchor_every": 0}, "--semantic.gsfl.anchor-every must be at least 1 iteration, got 0"),
+    ({"anchor_every": None, "anchor_every_fraction": 0.0}, "--semantic.gsfl.anchor-every-fraction must be in (0, 1], got 0.0"),
+])
+def test_an_anchor_period_that_makes_no_sense_is_a_one_line_error(tiny_run, gsfl, message):
+    with pytest.raises(SadgsError, match=re.escape(message)):
+        run_semantic(tiny_run, tiny_config(5, **gsfl), TORCH, progress=False)
+    assert not (tiny_run / "semantic" / "checkpoint.pt").exists()

@@ -23,7 +23,7 @@ class GeometryCommand:
     resume: bool = False
     """Continue the interrupted run in --out from its checkpoint (with the settings stored there)."""
     preset: PresetName = "paper"
-    """Starting values of a new run: `paper` (30k iterations, the 3DGS defaults) or `demo` (small and fast)."""
+    """Starting values of a new run: `paper` and `offline` (30k iterations, the 3DGS defaults) or `demo` (small and fast)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)

@@ -1,7 +1,7 @@
 """The manifest of `sadgs batch`: a YAML list of scenes with shared defaults, checked before any work.
 
     defaults:                      # optional; applies to every scene
-      preset: demo                 # paper | demo (default paper)
+      preset: demo                 # paper | offline | demo (default paper)
       queries: [red mug, plate]    # texts queried after training
       protocol: lerf-ovs           # how scenes with labels are scored
       frames: all                  # all | train | test

@@ -401,7 +401,7 @@ class BenchCommand:
     """Variants to run: per-view targets, SAD only, SAD+GSFL, SAD+GSFL absolute ∇D, SAD+GSFL relative ∇D/D,
     SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA."""
     preset: PresetName = "demo"
-    """Starting values of every run: `demo` (small and fast, deterministic) or `paper`."""
+    """Starting values of every run: `demo` (small and fast, deterministic), `offline` or `paper` (see `sadgs run --help`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)

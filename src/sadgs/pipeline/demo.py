@@ -104,7 +104,7 @@ class DemoCommand:
     queries: Annotated[tuple[str, ...], tyro.conf.arg(metavar="TEXT")] = DEMO_QUERIES
     """Texts to query after training; their overlays go into the report."""
     preset: PresetName = "demo"
-    """Starting values: `demo` (small and fast, deterministic) or `paper`."""
+    """Starting values: `demo` (small and fast, deterministic), `offline` or `paper` (see `sadgs run --help`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)

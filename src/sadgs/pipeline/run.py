@@ -31,6 +31,7 @@ from sadgs.config import (
     TextEncoderConfig,
     with_sections,
 )
+from sadgs.errors import input_error
 from sadgs.runs import RunFolder
 from sadgs.runtime import Runtime
 
@@ -270,7 +271,8 @@ class RunCommand:
     queries: Annotated[tuple[str, ...], tyro.conf.arg(metavar="TEXT")] = ()
     """Texts to query after training (relevancy maps, masks and overlays of the test views)."""
     preset: PresetName = "paper"
-    """Starting values of a new run: `paper` (the paper's iterations) or `demo` (small and fast)."""
+    """Starting values of a new run: `paper` (the paper's models, CLIP text space, and iterations), `offline` (the
+    paper's iterations with what pip installs: MiniLM, the capture's own tracks) or `demo` (small and fast)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -287,4 +289,35 @@ class RunCommand:
         cfg = with_sections(preset(self.preset), self)
         run_pipeline(self.scene, self.out, cfg, queries=self.queries)
         print(f"report: {self.out / 'report.md'}")
+        return 0
+
+
+@dataclass
+class ConfigCommand:
+    """Print the resolved config as JSON: a preset's (with any flags given), or the one a run folder records,
+    which every later command on that run starts from."""
+
+    run_dir: Annotated[Optional[Path], tyro.conf.Positional, tyro.conf.arg(metavar="RUN")] = None
+    """A run folder: print its recorded config.json (with any flags given applied). Without it, the preset's."""
+    preset: PresetName = "paper"
+    """The preset to print when no run folder is given (`paper`, `offline` or `demo`)."""
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    priors: PriorsConfig = field(default_factory=PriorsConfig)
+    text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+    semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    decoding: DecodingConfig = field(default_factory=DecodingConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def run(self) -> int:
+        import json
+
+        from sadgs.config import preset, to_dict
+
+        if self.run_dir is not None and not RunFolder(self.run_dir).has_config():
+            raise input_error(self.run_dir, "no config.json: not a run folder", "give a folder made by `sadgs run` or drop it")
+        print(json.dumps(to_dict(with_sections(preset(self.preset), self)), indent=2, ensure_ascii=False))
         return 0

@@ -21,7 +21,7 @@ class PriorsCommand:
     out: Path
     """Run folder; writes RUN/priors/ (an existing run's recorded config is the starting point)."""
     preset: PresetName = "paper"
-    """Starting values of a new run: `paper` or `demo`."""
+    """Starting values of a new run: `paper`, `offline` or `demo` (see `sadgs run --help`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)

@@ -236,7 +236,8 @@ def check_qwen_folder(path: Path) -> None:
     lie next to it, and the installed transformers knows the architecture."""
     config_path = path / "config.json"
     if not config_path.is_file():
-        raise input_error(path, "no Qwen3-VL weights here (config.json missing)", "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder")
+        raise input_error(path, "no Qwen3-VL weights here (config.json missing)",
+                          "download e.g. Qwen/Qwen3-VL-8B-Instruct to this folder, or pass --priors.describer qwen3-vl:<model dir>")
     config = read_json(config_path)
     model_type = config.get("model_type") if isinstance(config, dict) else None
     if model_type != "qwen3_vl":

@@ -25,6 +25,7 @@ import numpy as np
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError, first_line, input_error
+from sadgs.priors.weights import weights_dir
 
 if TYPE_CHECKING:
     import torch
@@ -231,7 +232,7 @@ def check_sam2_checkpoint(checkpoint: Path, config: str | None) -> str:
         raise input_error(
             checkpoint,
             "SAM2 checkpoint not found",
-            f"download e.g. sam2.1_hiera_large.pt from {SAM2_CHECKPOINTS_URL} and give its path as sam2:<file>",
+            f"download e.g. sam2.1_hiera_large.pt from {SAM2_CHECKPOINTS_URL} into {weights_dir()}, or give its path as sam2:<file>",
         )
     config = config or sam2_config_for(checkpoint)
     package = _sam2_package()
@@ -371,7 +372,8 @@ def check_sam_checkpoint(checkpoint: Path) -> str:
     name says `vit_l` / `vit_b`), whose width the checkpoint's patch embedding must have."""
     if not checkpoint.is_file():
         raise input_error(
-            checkpoint, "SAM checkpoint not found", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
+            checkpoint, "SAM checkpoint not found",
+            f"download sam_vit_h_4b8939.pth from {SAM_CHECKPOINTS_URL} into {weights_dir()}, or pass --priors.masks sam:<file>",
         )
     if importlib.util.find_spec("segment_anything") is None:
         raise SadgsError("SAM masks need the `segment-anything` package (pip install 'sadgs[sam]')")
@@ -380,7 +382,7 @@ def check_sam_checkpoint(checkpoint: Path) -> str:
     patch = state.get("image_encoder.patch_embed.proj.weight") if isinstance(state, dict) else None
     if patch is None:
         raise input_error(
-            checkpoint, "not a SAM checkpoint (no image encoder weights)", f"download sam_vit_h_4b8939.pt from {SAM_CHECKPOINTS_URL}"
+            checkpoint, "not a SAM checkpoint (no image encoder weights)", f"download sam_vit_h_4b8939.pth from {SAM_CHECKPOINTS_URL}"
         )
     if int(patch.shape[0]) != SAM_WIDTHS[arch]:
         raise input_error(

@@ -6,7 +6,10 @@ server that is down fails in seconds, not after the geometry stage. Everything h
 lists and small files only: no model is built and no tensor of a checkpoint is read (SAM2's input transforms,
 which depend on the installed torch, are built once on an 8-px image).
 
-`auto` specs (the defaults) take what the capture brings: Gaussian Grouping's `object_mask/` or DEVA's
+Model files named without a folder (the `paper` preset's `sam:sam_vit_h_4b8939.pth`) are found in the
+working directory or the weights folder (`sadgs.priors.weights`).
+
+`auto` specs take what the capture brings: Gaussian Grouping's `object_mask/` or DEVA's
 `Annotations/` as tracks, `descriptions.json` as descriptions; without them the error says what to pass.
 """
 
@@ -31,6 +34,7 @@ from sadgs.priors.masks import (
 )
 from sadgs.priors.text_encoders import check_text_encoder, parse_encoder_name
 from sadgs.priors.tracking import check_imported_masks
+from sadgs.priors.weights import locate_weights
 from sadgs.scene.types import Scene
 
 MASK_FOLDERS = {"import-gg": "object_mask", "import-deva": "Annotations"}
@@ -73,17 +77,20 @@ def normalized_specs(cfg: PriorsConfig, scene: Path) -> PriorsConfig:
     SAM2 release checkpoint's config named. Two spellings of the same priors normalise to the same strings."""
     cfg = resolve_specs(cfg, scene)
     masks = parse_mask_spec(cfg.masks)
-    masks = dataclasses.replace(masks, path=masks.path.expanduser().resolve())
+    model = masks.kind in ("sam", "sam2")
+    masks = dataclasses.replace(masks, path=locate_weights(masks.path) if model else masks.path.expanduser().resolve())
     if masks.kind == "sam2" and masks.config is None:
         with contextlib.suppress(SadgsError):
             masks = dataclasses.replace(masks, config=sam2_config_for(masks.path))
     describer = parse_describer_spec(cfg.describer)
-    if describer.kind in ("file", "qwen3-vl"):
+    if describer.kind == "file":
         describer = dataclasses.replace(describer, target=str(Path(describer.target).expanduser().resolve()))
+    elif describer.kind == "qwen3-vl":
+        describer = dataclasses.replace(describer, target=str(locate_weights(describer.target)))
     video_checkpoint = cfg.video_checkpoint
     if video_checkpoint:
         path, _, config = video_checkpoint.partition(",")
-        path = Path(path).expanduser().resolve()
+        path = locate_weights(path)
         if not config:
             with contextlib.suppress(SadgsError):
                 config = sam2_config_for(path)

@@ -192,7 +192,7 @@ def openclip_checkpoint(arch: str, pretrained: str) -> Path:
             raise SadgsError(
                 f"openclip:{arch}/{pretrained}: weights not in the local cache (expected under {expected}); sadgs never "
                 f"downloads: fetch them once with `python -c \"import open_clip; open_clip.create_model('{arch}', "
-                f"pretrained='{pretrained}')\"` or pass a checkpoint file as openclip:{arch}/<path>"
+                f"pretrained='{pretrained}')\"`, or pass a checkpoint file with --text-encoder.name openclip:{arch}/<file>"
             )
         return found
     path = Path(pretrained).expanduser()

@@ -33,26 +33,38 @@ from sadgs.semantic.truth import count_truth
 # ---- schedule ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class GSFLSchedule:
-    """When GSFL is active and the τ_conf ramp, in semantic iterations (0-based step numbers).
+    """When GSFL is active, the τ_conf ramp and the anchor EMA period, in semantic iterations (0-based steps).
 
     Steps 0 .. warmup−1 are the warm-up (M' = M_2D); from step `warmup` on GSFL refines. τ_conf equals
-    `tau_start` at step `warmup`, rises linearly to `tau_end` at step `warmup + ramp`, then stays.
+    `tau_start` at step `warmup`, rises linearly to `tau_end` at step `warmup + ramp`, then stays. The
+    anchors are updated after every `anchor_every`-th active iteration.
     """
 
     warmup: int
     ramp: int
     tau_start: float
     tau_end: float
+    iterations: int
+    anchor_every: int
 
     @classmethod
     def from_config(cls, cfg: GSFLConfig, iterations: int) -> "GSFLSchedule":
-        """Scale the paper's 5000/20000 warm-up and 10000/20000 ramp to this run's iteration count."""
+        """Scale the paper's 5000/20000 warm-up, 10000/20000 ramp and 500/20000 Δ_anc to this run's iteration
+        count (an absolute `anchor_every` overrides the last)."""
+        period = cfg.anchor_every if cfg.anchor_every is not None else max(1, int(round(cfg.anchor_every_fraction * iterations)))
         return cls(
             warmup=int(round(cfg.warmup_fraction * iterations)),
             ramp=int(round(cfg.ramp_fraction * iterations)),
             tau_start=cfg.tau_conf_start,
             tau_end=cfg.tau_conf_end,
+            iterations=iterations,
+            anchor_every=period,
         )
+
+    @property
+    def anchor_updates(self) -> int:
+        """How many EMA updates a run of `iterations` makes (the paper's schedule: (20000 − 5000) / 500 = 30)."""
+        return max(self.iterations - self.warmup, 0) // self.anchor_every
 
     def active(self, step: int) -> bool:
         return step >= self.warmup
@@ -169,38 +181,39 @@ class AnchorEMA:
     are accumulated per iteration and cleared by `apply`. This uses the features the loop computes
     anyway (no extra renders) and averages over Δ_anc viewpoints rather than a fixed sample. An anchor
     whose track had no pixel in those views keeps its value. No gradient flows (inputs are detached).
+
+    The (K, D) sums and K counts live on the anchors' device, so φ(F) never leaves it; the sums are float64
+    (a pixel's share of a sum over Δ_anc views of a million pixels each is below float32's resolution).
     """
 
-    def __init__(self, n_anchors: int, dim: int) -> None:
-        self.sums = torch.zeros(n_anchors, dim, dtype=torch.float64)
-        self.counts = torch.zeros(n_anchors, dtype=torch.int64)
+    def __init__(self, n_anchors: int, dim: int, device: torch.device | str = "cpu") -> None:
+        self.sums = torch.zeros(n_anchors, dim, dtype=torch.float64, device=device)
+        self.counts = torch.zeros(n_anchors, dtype=torch.int64, device=device)
 
     @torch.no_grad()
     def accumulate(self, projected: torch.Tensor, labels: torch.Tensor) -> None:
-        labels = labels.long().cpu()
-        self.sums.index_add_(0, labels, projected.detach().to(device="cpu", dtype=torch.float64))
+        labels = labels.long().to(self.sums.device)
+        self.sums.index_add_(0, labels, projected.detach().to(device=self.sums.device, dtype=torch.float64))
         self.counts += torch.bincount(labels, minlength=self.counts.numel())
 
     @torch.no_grad()
     def apply(self, anchors: torch.Tensor, momentum: float) -> torch.Tensor:
         """The updated (K, D) anchors (same dtype/device as `anchors`); clears the accumulators."""
-        seen = self.counts > 0
-        updated = anchors.detach().clone()
-        if bool(seen.any()):
-            mean = F.normalize(self.sums[seen] / self.counts[seen].unsqueeze(1).to(torch.float64), dim=-1)
-            old = anchors.detach()[seen.to(anchors.device)].to(torch.float64).cpu()
-            new = F.normalize(momentum * old + (1.0 - momentum) * mean, dim=-1)
-            updated[seen.to(anchors.device)] = new.to(dtype=anchors.dtype, device=anchors.device)
+        seen = (self.counts > 0).to(anchors.device)
+        mean = F.normalize(self.sums / self.counts.clamp_min(1).unsqueeze(1).to(torch.float64), dim=-1).to(anchors.device)
+        new = F.normalize(momentum * anchors.detach().to(torch.float64) + (1.0 - momentum) * mean, dim=-1)
+        updated = torch.where(seen.unsqueeze(1), new.to(anchors.dtype), anchors.detach())
         self.sums.zero_()
         self.counts.zero_()
         return updated
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return {"sums": self.sums.clone(), "counts": self.counts.clone()}
+        """The sums and counts on the host (a checkpoint loads on any device)."""
+        return {"sums": self.sums.cpu().clone(), "counts": self.counts.cpu().clone()}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        self.sums = state["sums"].clone().to(torch.float64)
-        self.counts = state["counts"].clone().to(torch.int64)
+        self.sums = state["sums"].to(device=self.sums.device, dtype=torch.float64).clone()
+        self.counts = state["counts"].to(device=self.counts.device, dtype=torch.int64).clone()
 
 
 # ---- the loop as one object -------------------------------------------------------------------------
@@ -229,7 +242,7 @@ class GeoSemanticFeedback:
     It owns the schedule (warm-up, τ_conf ramp), the geometric term, the three gates, the anchors and their
     tracked-mask EMA with its Δ_anc timing, the per-iteration diagnostics and their ground-truth counts (when
     the scene has ground truth), and its checkpoint state. The EMA accumulates the tracker's pixels of every
-    active iteration and updates the anchors after every `anchor_every`-th active iteration (the first after
+    active iteration and updates the anchors after every Δ_anc-th active iteration (the first after
     iteration warmup + Δ_anc − 1), once the view's targets have been taken.
     """
 
@@ -239,7 +252,7 @@ class GeoSemanticFeedback:
         self.cfg = cfg
         self.schedule = GSFLSchedule.from_config(cfg, iterations)
         self.anchors = anchors.detach().clone()
-        self.ema = AnchorEMA(anchors.shape[0], anchors.shape[1])
+        self.ema = AnchorEMA(anchors.shape[0], anchors.shape[1], anchors.device)
         self.instance_of_label = instance_of_label
         self.rows: list[tuple] = []
 
@@ -293,7 +306,12 @@ class GeoSemanticFeedback:
     def anchor_update_due(self, step: int) -> bool:
         """Whether the anchors are updated at the end of iteration `step`: after every Δ_anc-th active iteration."""
         done = step + 1 - self.schedule.warmup
-        return self.cfg.anchor_ema and done > 0 and done % self.cfg.anchor_every == 0
+        return self.cfg.anchor_ema and done > 0 and done % self.schedule.anchor_every == 0
+
+    @property
+    def anchor_updates(self) -> int:
+        """The number of anchor EMA updates this run makes (0 with the EMA off)."""
+        return self.schedule.anchor_updates if self.cfg.anchor_ema else 0
 
     def state_dict(self) -> dict[str, Any]:
         """Everything that changes while training: the anchors, the EMA's sums and the diagnostics rows."""

@@ -81,6 +81,8 @@ def write_outputs(data: SemanticData, state: "TrainingState", out_dir: Path) -> 
         active = [r for r in rows if r[2]]
         last = active[-max(1, len(active) // 10) :] if active else []
         metrics["gsfl_warmup"] = feedback.schedule.warmup
+        metrics["gsfl_anchor_every"] = feedback.schedule.anchor_every
+        metrics["gsfl_anchor_updates"] = feedback.anchor_updates
         metrics["gsfl_depth_term"] = scfg.gsfl.depth_term
         metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r[4] for r in last])) if last else None
         metrics["gsfl_final_update_rate"] = float(np.mean([r[5] for r in last])) if last else None

@@ -38,6 +38,11 @@ def run_semantic(
         if getattr(semantic.gsfl, name) < 0:
             raise SadgsError(f"--semantic.gsfl.{name.replace('_', '-')} must be >= 0 (a factor exp(−λ·edge) ≤ 1), "
                              f"got {getattr(semantic.gsfl, name)}")
+    if semantic.gsfl.anchor_every is not None and semantic.gsfl.anchor_every < 1:
+        raise SadgsError(f"--semantic.gsfl.anchor-every must be at least 1 iteration, got {semantic.gsfl.anchor_every} "
+                         "(or leave it unset for --semantic.gsfl.anchor-every-fraction)")
+    if not 0 < semantic.gsfl.anchor_every_fraction <= 1:
+        raise SadgsError(f"--semantic.gsfl.anchor-every-fraction must be in (0, 1], got {semantic.gsfl.anchor_every_fraction}")
     run = RunFolder(run_dir)
     if not run.root.is_dir():
         raise input_error(run.root, "run folder not found", "create it with `sadgs geometry DATA --out RUN`")

@@ -173,6 +173,10 @@ class SemanticTrainer:
         state = TrainingState(self.data, scfg, self.gsfl_on)
         if checkpoint is not None:
             state.restore(checkpoint, checkpoint_path)
+        if state.feedback is not None:
+            schedule = state.feedback.schedule
+            print(f"semantic: GSFL from iteration {schedule.warmup}, τ_conf {schedule.tau_start:.2f} → {schedule.tau_end:.2f} "
+                  f"over {schedule.ramp}; {state.feedback.anchor_updates} anchor EMA updates (every {schedule.anchor_every})")
         run_training(state, desc="semantic", total=scfg.iterations, checkpoint_path=checkpoint_path,
                      checkpoint_every=scfg.checkpoint_every, on_step=on_step, progress=progress)
         state.save_checkpoint(checkpoint_path)
