@@ -119,3 +119,18 @@ def test_paper_preset_runs_end_to_end_in_the_clip_space(toy_scene, clip_hub_cach
     assert "30 anchor EMA updates (every 1)" in result.stdout
     assert f"Consensus anchors in `{PAPER_TEXT_ENCODER}`" in (run / "report.md").read_text()
     assert any((run / "query").iterdir())  # the query ran: its maps, masks and figure
+    shown = json.loads(sadgs("config", run, env=local_only(tmp_path)).stdout)  # what later commands start from
+    assert shown["text_encoder"]["name"] == PAPER_TEXT_ENCODER and shown["priors"]["masks"].startswith("import-gg:")
+
+
+def test_sadgs_config_prints_the_paper_preset_and_the_flags_given(tmp_path):
+    env = local_only(tmp_path)
+    shown = sadgs("config", "--preset", "paper", "--semantic.iterations", "2000", env=env)
+    assert shown.returncode == 0, shown.stderr
+    config = json.loads(shown.stdout)
+    assert config["preset"] == "paper" and config["text_encoder"]["name"] == PAPER_TEXT_ENCODER
+    assert config["priors"]["masks"] == "sam:sam_vit_h_4b8939.pth" and config["semantic"]["iterations"] == 2000
+    assert config["semantic"]["gsfl"]["anchor_every_fraction"] == 0.025 and config["semantic"]["gsfl"]["anchor_every"] is None
+    offline = json.loads(sadgs("config", "--preset", "offline", env=env).stdout)
+    assert offline["text_encoder"]["name"] == "minilm" and offline["decoding"]["temperature"] == 1.0
+    assert "no config.json: not a run folder" in the_error(sadgs("config", tmp_path / "nothing", env=env))

@@ -10,7 +10,15 @@ from PIL import Image
 
 from sadgs.config import AnchorConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.anchors import build_anchors, load_anchors, plot_anchor_similarity, save_anchors, similar_pairs
+from sadgs.priors.anchors import (
+    build_anchors,
+    consensus_rows,
+    consensus_summary,
+    load_anchors,
+    plot_anchor_similarity,
+    save_anchors,
+    similar_pairs,
+)
 
 
 class TableEncoder:
@@ -45,6 +53,13 @@ def test_rule_on_known_vectors() -> None:
     assert anchors.cosines[2]["b"] == pytest.approx(cos[3], abs=1e-4)
     np.testing.assert_allclose(np.linalg.norm(anchors.vectors, axis=1), 1, atol=1e-6)
     assert anchors.fallback == [] and anchors.encoder == "table"
+
+
+def test_consensus_counts_say_what_tau_did_per_object() -> None:
+    encoder = TableEncoder({"a": [1, 0, 0], "a2": [0.9, 0.1, 0], "b": [0, 1, 0], "c": [0, 0, 1], "c2": [0.1, 0, 1]})
+    anchors = build_anchors({2: _desc("a", "a2", "a", "b"), 5: _desc("c", "c2")}, encoder, AnchorConfig(tau=0.8))
+    assert consensus_rows(anchors) == [(2, "a", 3, 1), (5, "c2", 2, 0)]  # the name: the kept text nearest the anchor
+    assert consensus_summary(anchors) == "anchors (τ = 0.8, table): 2 objects, 5 descriptions kept, 1 dropped; most dropped: 'a' 1 of 4"
 
 
 def test_no_consensus_falls_back_to_all_with_warning(tmp_path: Path) -> None:

@@ -160,6 +160,24 @@ def load_anchors(directory: Path | str) -> Anchors:
     )
 
 
+def consensus_rows(anchors: Anchors) -> list[tuple[int, str, int, int]]:
+    """Per object: (track id, name, descriptions kept, descriptions dropped by τ), what τ did to each anchor."""
+    return [(i, name, len(anchors.kept[i]), len(anchors.dropped[i])) for i, name in zip(anchors.ids, anchors.names)]
+
+
+def consensus_summary(anchors: Anchors) -> str:
+    """One line: how many descriptions τ kept and dropped, and the objects that lost the most."""
+    rows = consensus_rows(anchors)
+    kept, dropped = sum(r[2] for r in rows), sum(r[3] for r in rows)
+    worst = sorted((r for r in rows if r[3]), key=lambda r: (-r[3] / (r[2] + r[3]), r[0]))[:3]
+    line = f"anchors (τ = {anchors.tau}, {anchors.encoder}): {len(rows)} objects, {kept} descriptions kept, {dropped} dropped"
+    if worst:
+        line += "; most dropped: " + ", ".join(f"{name!r} {d} of {k + d}" for _, name, k, d in worst)
+    if anchors.fallback:
+        line += f"; {len(anchors.fallback)} without consensus (all descriptions used)"
+    return line
+
+
 def similar_pairs(anchors: Anchors, mark: float) -> list[tuple[int, int, float]]:
     """(id_a, id_b, cosine) for every pair of anchors with cosine > mark: the ambiguous objects."""
     sims = anchors.vectors @ anchors.vectors.T

@@ -238,5 +238,6 @@ def build_and_save_anchors(descriptions: dict, cfg: PipelineConfig, out_dir: Pat
 
     anchors = anchor_module.build_anchors(descriptions, encoder, cfg.anchors)
     anchor_module.save_anchors(anchors, out_dir)
+    print(anchor_module.consensus_summary(anchors), flush=True)
     anchor_module.plot_anchor_similarity(anchors, out_dir / "anchor_similarity.png", cfg.anchors.similarity_mark)
     return [out_dir / "anchors.json", out_dir / "anchors.safetensors", out_dir / "anchor_similarity.png"]
