@@ -82,12 +82,16 @@ def test_ray_batch_fails_the_broken_scene_matches_sequential_and_skips_on_rerun(
         assert record["attempts"] == 1 and not record["skipped"] and record["miou"] is not None
         report = json.loads((run / "report.json").read_text())
         assert record["miou"] == report["semantic"]["miou"] and record["psnr"] == report["geometry"]["psnr"]
+        assert record["queries"] == report["semantic"]["queries"] == report["eval"]["lerf-ovs"]["pairs"] > 0
         recorded = json.loads((run / "config.json").read_text())
         assert recorded["geometry"]["iterations"] == (12 if name == "c" else 10)
         assert recorded["runtime"]["threads"] == 1 and recorded["evaluation"]["frames"] == "test"
         assert "sadgs run: [4/4] eval-lerf-ovs: done" in (out / f"{name}.log").read_text()
     mean = result["mean"]
     assert mean["complete"] == 3 and mean["miou"] == pytest.approx(sum(scenes_of[n]["miou"] for n in "abc") / 3)
+    pooled = sum(scenes_of[n]["miou"] * scenes_of[n]["queries"] for n in "abc") / sum(scenes_of[n]["queries"] for n in "abc")
+    assert result["headline"]["scene_mean"]["miou"] == mean["miou"] and result["headline"]["scene_mean"]["scenes"] == 3
+    assert result["headline"]["query_mean"]["miou"] == pytest.approx(pooled)
     table = (out / "summary.md").read_text()
     assert re.search(r"^\| a \| complete \| \d+\.\d \|", table, re.M) and "| broken | failed |" in table
     assert (out / "summary_miou.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

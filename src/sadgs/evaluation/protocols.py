@@ -29,11 +29,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Literal, Optional
+from typing import Any, Callable, Iterable, Literal, Optional
 
 import numpy as np
 
 from sadgs.errors import SadgsError
+from sadgs.evaluation.aggregation import QUERY_MEAN, mean_of_means
 from sadgs.evaluation.filters import (
     average_pool_29,
     average_pool_majority,
@@ -125,7 +126,12 @@ class FrameScore:
 
 @dataclass
 class ProtocolResult:
-    """All scores of one protocol on one label set, with the totals the papers report."""
+    """All scores of one protocol on one label set, with the totals the papers report.
+
+    `miou` and `localization_accuracy` are the protocol's own numbers: the *query mean*, every labelled
+    (frame, query) pair one sample, as the peers' evaluation code scores a scene (and so the number a scene has
+    in their per-scene tables). `frame_mean()` is the other aggregation, each frame counting once
+    (`sadgs.evaluation.aggregation`)."""
 
     protocol: str
     frames: list[FrameScore]
@@ -136,7 +142,7 @@ class ProtocolResult:
 
     @property
     def miou(self) -> float:
-        """Mean IoU over all (frame, query) pairs, as every peer computes it (not a mean of frame means)."""
+        """Mean IoU over all (frame, query) pairs, as every peer computes it: the query mean, not a mean of frame means."""
         pairs = self.pairs
         return float(np.mean([q.iou for q in pairs])) if pairs else float("nan")
 
@@ -153,6 +159,19 @@ class ProtocolResult:
         """3D-OVS accuracy: mean over frames of the exact-row-match rate, or None for open protocols."""
         values = [f.accuracy for f in self.frames if f.accuracy is not None]
         return float(np.mean(values)) if values else None
+
+    def frame_mean(self) -> dict[str, float | int | None]:
+        """The mean over frames of each frame's mean IoU and hit rate (frames without queries left out), with the
+        number of frames; no peer reports it, it differs from the query mean when frames hold different numbers
+        of queries."""
+        scored = [f for f in self.frames if f.queries]
+        localizes = bool(scored) and scored[0].queries[0].hit is not None
+        return {
+            "miou": mean_of_means([float(np.mean([q.iou for q in f.queries])) for f in scored]),
+            "localization_accuracy": mean_of_means([sum(bool(q.hit) for q in f.queries) / len(f.queries)
+                                                    for f in scored]) if localizes else None,
+            "frames": len(scored),
+        }
 
     @property
     def n_missing(self) -> int:
@@ -172,7 +191,9 @@ class ProtocolResult:
             for name, qs in grouped.items()
         }
 
-    def summary(self) -> dict[str, float | int | str | None]:
+    def summary(self) -> dict[str, Any]:
+        """The totals of `eval/*.json`: `miou` and `localization_accuracy` are the query mean over the `pairs`
+        (frame, query) pairs (`aggregation` says so), `frame_mean` holds the frame mean and its frame count."""
         return {
             "protocol": self.protocol,
             "frames": len(self.frames),
@@ -181,6 +202,8 @@ class ProtocolResult:
             "localization_accuracy": self.localization_accuracy,
             "pixel_accuracy": self.pixel_accuracy,
             "missing": self.n_missing,
+            "aggregation": QUERY_MEAN,
+            "frame_mean": self.frame_mean(),
         }
 
     def to_dict(self) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
+from sadgs.evaluation.aggregation import FRAME_MEAN, NOTE, QUERY_MEAN
 from sadgs.evaluation.protocols import ProtocolResult
 
 
@@ -18,13 +19,17 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def summary_table(results: Sequence[ProtocolResult]) -> str:
-    """One row per protocol: frames, pairs, mIoU, localization and pixel accuracy (%), missing maps."""
-    rows = [
-        [r.protocol, str(len(r.frames)), str(len(r.pairs)), _percent(r.miou), _percent(r.localization_accuracy),
-         _percent(r.pixel_accuracy), str(r.n_missing)]
-        for r in results
-    ]
-    return markdown_table(["protocol", "frames", "pairs", "mIoU (%)", "loc. acc. (%)", "pixel acc. (%)", "missing"], rows)
+    """One row per protocol: frames, queries, mIoU and localization (%) as the query mean (the protocol's own
+    number) and the frame mean, pixel accuracy (%), missing maps; then the line that defines the two means."""
+    rows = []
+    for r in results:
+        frame_mean = r.frame_mean()
+        rows.append([r.protocol, str(len(r.frames)), str(len(r.pairs)), _percent(r.miou), _percent(r.localization_accuracy),
+                     _percent(frame_mean["miou"]), _percent(frame_mean["localization_accuracy"]),  # type: ignore[arg-type]
+                     _percent(r.pixel_accuracy), str(r.n_missing)])
+    header = ["protocol", "frames", "queries", f"mIoU (%), {QUERY_MEAN}", f"loc. acc. (%), {QUERY_MEAN}",
+              f"mIoU (%), {FRAME_MEAN}", f"loc. acc. (%), {FRAME_MEAN}", "pixel acc. (%)", "missing"]
+    return markdown_table(header, rows) + "\n" + NOTE + "\n"
 
 
 def category_table(result: ProtocolResult) -> str:

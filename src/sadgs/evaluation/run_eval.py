@@ -6,8 +6,9 @@ feature maps are kept, so that the sweep decodes them again at every temperature
 path and rescoring at every f_fg costs no render. Relevancy maps are scored by the protocol code of
 `sadgs.evaluation.protocols`, the same code `sadgs eval-maps` uses on other methods' maps.
 
-Outputs: `RUN/eval/<protocol>.json` (totals, per query, per frame), `RUN/eval/<protocol>.md` (the markdown
-tables that go into `RUN/report.md`), and with `--sweep` `RUN/eval/<protocol>_sweep.{json,png}`.
+Outputs: `RUN/eval/<protocol>.json` (totals as the query mean and the frame mean, see
+`sadgs.evaluation.aggregation`; per query; per frame), `RUN/eval/<protocol>.md` (the markdown tables that go
+into `RUN/report.md`), and with `--sweep` `RUN/eval/<protocol>_sweep.{json,png}`.
 """
 
 from __future__ import annotations

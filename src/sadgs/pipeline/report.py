@@ -1,7 +1,9 @@
 """A run's report: `RUN/report.md` (stages, numbers, figures, evaluation tables, query overlays) and
 `RUN/report.json` (`{"stages": {name: seconds}, "geometry": {"psnr", ...}, "semantic": {"miou", "loc_acc",
-"relevancy", "per_query": {query: {"miou", "loc_acc", "pairs"}}, ...}}`; `relevancy` is the mode the scored
-protocol decoded with, `canonical` or `scene`, and `pairs` the labelled frames a query is scored on).
+"queries", "aggregation", "relevancy", "per_query": {query: {"miou", "loc_acc", "pairs"}}, ...}}`; `miou` and
+`loc_acc` are the main protocol's query mean over its `queries` labelled (frame, query) pairs, which `aggregation`
+names (`sadgs.evaluation.aggregation`), `relevancy` is the mode the scored protocol decoded with, `canonical` or
+`scene`, and `pairs` the labelled frames a query is scored on).
 
 The report is rebuilt from what the run folder holds (manifest, each stage's metrics.json, `eval/*.md`,
 `query/*/query.json`), so any command that adds to a run can refresh it and nothing is lost.
@@ -12,6 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional
 
+from sadgs.evaluation.aggregation import QUERY_MEAN, SCENE_MEAN
 from sadgs.io import read_json, write_json, write_text
 from sadgs.runs import RunFolder
 
@@ -69,6 +72,8 @@ def report_numbers(run: RunFolder) -> dict[str, Any]:
         "semantic": {
             "miou": main.get("miou"),
             "loc_acc": main.get("localization_accuracy"),
+            "queries": main.get("pairs"),
+            "aggregation": main.get("aggregation", QUERY_MEAN) if main else None,  # files before it was named: the same
             "protocol": main.get("protocol"),
             "relevancy": main_result.get("relevancy", "canonical") if main_result else None,
             "per_query": per_query,
@@ -107,6 +112,20 @@ def _query_section(run: RunFolder) -> list[str]:
     return (["## Queries", ""] + lines) if lines else []
 
 
+def _consensus_table(run: RunFolder) -> list[str]:
+    """Per object, the descriptions the consensus threshold τ kept and dropped (`priors/anchors.json`)."""
+    from sadgs.priors.anchors import consensus_rows, load_anchors
+
+    if not (run.root / "priors" / "anchors.json").is_file():
+        return []
+    anchors = load_anchors(run.root / "priors")
+    lines = [f"Consensus anchors in `{anchors.encoder}` at τ = {anchors.tau}: descriptions kept and dropped per object"
+             + (f" (no consensus, all used: ids {anchors.fallback})" if anchors.fallback else "") + ".", "",
+             "| id | object | kept | dropped |", "|---|---|---|---|"]
+    lines += [f"| {i} | {name} | {kept} | {dropped} |" for i, name, kept, dropped in consensus_rows(anchors)]
+    return lines + [""]
+
+
 def write_run_report(run: RunFolder) -> Path:
     """Write `RUN/report.md` and `RUN/report.json` from the run's current contents; returns the .md path."""
     numbers = report_numbers(run)
@@ -135,6 +154,7 @@ def write_run_report(run: RunFolder) -> Path:
         lines += ["## Priors", "",
                   f"{priors.get('tracks')} tracks, {priors.get('described_tracks')} described with "
                   f"{priors.get('descriptions')} descriptions.", ""]
+        lines += _consensus_table(run)
         lines += _link(run, "priors/anchor_similarity.png", "anchor similarity")
     semantic = _metrics(run, "semantic")
     if semantic:
@@ -153,6 +173,13 @@ def write_run_report(run: RunFolder) -> Path:
     tables = sorted(eval_dir.glob("*.md")) if eval_dir.is_dir() else []
     if tables:
         lines += ["## Evaluation", ""]
+        sem = numbers["semantic"]
+        if sem["miou"] is not None:
+            localization = f" and localization {_fmt(sem['loc_acc'], 2, 100)}%" if sem["loc_acc"] is not None else ""
+            lines += [f"Headline (`report.json`, {sem['protocol']}): mIoU {_fmt(sem['miou'], 2, 100)}%{localization}, "
+                      f"the {sem['aggregation']} over {sem['queries']} queries (labelled (frame, query) pairs): the "
+                      f"protocol's own number for this scene. Over several scenes `sadgs batch` gives the {SCENE_MEAN} "
+                      f"and the {QUERY_MEAN}.", ""]
         for table in tables:
             lines += [table.read_text().rstrip(), ""]
             lines += _link(run, f"eval/{table.stem}_sweep.png", f"{table.stem} decoding sweep")
