@@ -125,3 +125,24 @@ def test_load_errors(tmp_path: Path) -> None:
     (tmp_path / "anchors.safetensors").unlink()
     with pytest.raises(SadgsError, match="anchor vectors not found"):
         load_anchors(tmp_path)
+
+
+def test_anchor_tau_benchmark_measures_tau_on_your_own_descriptions(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from sadgs.priors.formats import write_descriptions
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "anchor_tau.py"
+    path = tmp_path / "descriptions.json"
+    write_descriptions(path, {1: _desc("red mug", "a red cup", "red coffee mug"), 2: _desc("green bottle", "a glass bottle")})
+    result = subprocess.run([sys.executable, str(script), "--descriptions", str(path)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    assert report["objects"] == str(path) and report["encoder"] == "minilm"
+    kept = [row["your_descriptions_kept_as_given"] for row in report["sweep"]]
+    assert kept == sorted(kept, reverse=True) and 0 < kept[0] <= 1  # a higher τ never keeps more
+    write_descriptions(path, {1: _desc("red mug")})
+    alone = subprocess.run([sys.executable, str(script), "--descriptions", str(path)], capture_output=True, text=True, timeout=300)
+    assert alone.returncode != 0 and "needs descriptions of at least 2 tracks" in alone.stderr
