@@ -28,8 +28,10 @@ from sadgs.semantic.head import ProjectionHead
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
 
-CHUNK = 1 << 16
-"""Pixels or Gaussians decoded at once: bounds the memory of the D-dim (or 128-dim) intermediates."""
+CHUNK = 1 << 14
+"""Pixels or Gaussians decoded at once. 16k rows of φ's 128-d hidden layer (8 MB) stay in the CPU's cache between
+the hidden layer and the dots that read it; at 64k rows (32 MB) the pass is memory-bound and a viewer query over
+1M Gaussians took 5× as long (`benchmarks/viewer.py`)."""
 
 
 def _as_tensor(x: ArrayLike, like: torch.Tensor | None = None) -> torch.Tensor:
