@@ -94,6 +94,7 @@ def main() -> None:
                 start = time.perf_counter()
                 folded = field.folded([query])
                 inside_w, seen_w = mask_weights(field, folded, field.threshold)
+                inside_w = inside_w[0]
                 rules = {}
                 for share in args.shares or [cfg.query.extract_share]:
                     share_cfg = dataclasses.replace(cfg_v, query=dataclasses.replace(cfg_v.query, extract_share=share))

@@ -212,6 +212,25 @@ def test_export_keeps_gaussians_with_the_share_of_their_weight_inside_the_masks(
         assert extraction.candidates == len(expected) and extraction.best in expected
 
 
+def test_several_queries_share_one_extraction_pass_with_the_numbers_of_each_alone(run_dir: Path) -> None:
+    from sadgs.config import RuntimeConfig
+    from sadgs.query.extract import extract_objects, mask_weights
+    from sadgs.query.field import SemanticField
+    from sadgs.runtime import resolve_runtime
+
+    field = SemanticField.open(run_dir, RunFolder(run_dir).load_config(), resolve_runtime(RuntimeConfig(device="cpu", backend="torch")))
+    texts = ["red apple", "wooden chair"]
+    inside, seen = mask_weights(field, field.folded(texts), field.threshold)
+    assert inside.shape == (2, 45) and seen.shape == (45,)
+    for row, text in zip(inside, texts):
+        alone, seen_alone = mask_weights(field, field.folded([text]), field.threshold)
+        np.testing.assert_allclose(row, alone[0], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(seen, seen_alone, rtol=1e-6, atol=1e-9)
+    assert inside[0, :20].sum() > 0 and inside[0, 20:40].sum() == 0  # the apple's masks cover the left cluster only
+    both = extract_objects(field, field.folded(texts))
+    assert [e.selected.tolist() for e in both] == [extract_objects(field, field.folded([t]))[0].selected.tolist() for t in texts]
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

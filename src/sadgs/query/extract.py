@@ -5,7 +5,8 @@ rarely seen Gaussians carry features that can pass any threshold. The selection 
 2D masks instead: over the training views, each Gaussian's blending weights (α_i T_i per pixel, what it
 contributes to the rendered image) are summed inside the query's mask and over the whole view. Rendering
 a constant per-Gaussian value x_i = 1 and backpropagating the mask gives exactly Σ_pixels mask · α_i T_i as
-∂/∂x_i, so one render and one backward pass per view give both sums.
+∂/∂x_i, so one render and one backward pass per view give both sums; the masks of several queries are channels
+of the same render, so a run's queries share one pass over the views.
 
 Selected: Gaussians at least `min_opacity` opaque, seen (total weight ≥ `extract_min_weight`), with at
 least `extract_share` of their weight inside the masks; of those, the connected part (two Gaussians touch
@@ -41,27 +42,33 @@ class Extraction:
     """Index of the best match (the component's seed); −1 when nothing passed."""
 
 
-def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """(inside, seen): per Gaussian, the blending weight it puts inside the query's mask and over the view,
-    summed over the training views (all views when the scene has no split)."""
+def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float,
+                 progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, seen): per Gaussian, the blending weight it puts inside each folded query's mask, (Q, N), and
+    over the view, (N,), summed over the training views (all views when the scene has no split). One render of
+    Q + 1 channels and one backward pass per view, whatever the number of queries."""
+    from tqdm import tqdm
+
     from sadgs.render import render_gaussians
 
     cameras = [c for c in field.cameras if c.split == "train"] or list(field.cameras)
     gaussians = field.gaussians
-    n = len(gaussians)
-    inside = torch.zeros(n, dtype=torch.float64)
+    n, queries = len(gaussians), folded.n_queries
+    inside = torch.zeros(queries, n, dtype=torch.float64)
     seen = torch.zeros(n, dtype=torch.float64)
-    for camera in cameras:
-        mask = segment(field.relevancy_maps(camera, folded)[0], threshold).to(gaussians.means.dtype)
-        ones = torch.ones(n, 2, dtype=gaussians.means.dtype, device=gaussians.means.device, requires_grad=True)
+    # disable=None: tqdm's rule, a bar on a terminal only (an export's one-line error stays one line in a log)
+    for camera in tqdm(cameras, desc=f"3D extraction of {folded.n_queries} queries", unit="view",
+                       disable=None if progress else True):
+        masks = segment(field.relevancy_maps(camera, folded), threshold).to(gaussians.means.dtype)  # (Q, H, W)
+        ones = torch.ones(n, queries + 1, dtype=gaussians.means.dtype, device=gaussians.means.device, requires_grad=True)
         probe = dataclasses.replace(gaussians, features=ones)
         with torch.enable_grad():
             image = render_gaussians(probe, [camera], channels="features", backend=field.runtime.backend,
-                                     background=0.0).colors[0]  # (H, W, 2)
-            ((image[..., 0] * mask).sum() + image[..., 1].sum()).backward()
+                                     background=0.0).colors[0]  # (H, W, Q + 1)
+            ((image[..., :queries] * masks.permute(1, 2, 0)).sum() + image[..., queries].sum()).backward()
         grad = ones.grad.detach().double().cpu()
-        inside += grad[:, 0]
-        seen += grad[:, 1]
+        inside += grad[:, :queries].T
+        seen += grad[:, queries]
     return inside.numpy(), seen.numpy()
 
 
@@ -111,9 +118,10 @@ def select_object(field: SemanticField, inside: np.ndarray, seen: np.ndarray) ->
     return Extraction(selected, inside, seen, int(passed.sum()), int(index[best_local]))
 
 
-def extract_object(field: SemanticField, folded: FoldedQuery, threshold: Optional[float] = None) -> Extraction:
-    """The object's Gaussians for one folded query (see the module docstring), with the masks r > `threshold`
-    (default: the field's mask threshold; the viewer passes its slider's)."""
+def extract_objects(field: SemanticField, folded: FoldedQuery, threshold: Optional[float] = None,
+                    progress: bool = False) -> list[Extraction]:
+    """Each folded query's object (see the module docstring), with the masks r > `threshold` (default: the
+    field's mask threshold; the viewer passes its slider's), from one pass over the training views."""
     check_extract_options(field)  # before the renders
-    inside, seen = mask_weights(field, folded, field.threshold if threshold is None else threshold)
-    return select_object(field, inside, seen)
+    inside, seen = mask_weights(field, folded, field.threshold if threshold is None else threshold, progress)
+    return [select_object(field, row, seen) for row in inside]

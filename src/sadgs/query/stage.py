@@ -13,7 +13,7 @@ from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError
 from sadgs.io import atomic_path, write_figure, write_json
 from sadgs.query.cameras import camera_with_long_side
-from sadgs.query.extract import extract_object
+from sadgs.query.extract import extract_objects
 from sadgs.query.field import SemanticField, check_query
 from sadgs.query.relevancy import localize, localize_3d, segment
 from sadgs.runtime import Runtime
@@ -153,16 +153,19 @@ def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: Pi
     cameras = [camera_with_long_side(c, cfg.query.image_size) for c in field.select_views(views)]
     threshold = field.threshold
     rgb = {camera.name: field.render_rgb(camera) for camera in cameras}
+    folded = field.folded(texts)  # every query in one pass: one feature render per view, one extraction pass
+    bar = tqdm(cameras, desc=f"query: {len(texts)} relevancy maps", unit="view", disable=len(cameras) < 2 or not verbose)
+    all_maps = {camera.name: field.relevancy_maps(camera, folded).cpu().numpy().astype(np.float32) for camera in bar}
+    per_gaussian_all = field.gaussian_relevancy(folded)
+    extractions = extract_objects(field, folded, progress=verbose) if cfg.query.object_views > 0 else None
     summaries = []
-    for text in texts:
-        folded = field.folded([text])
+    for index, text in enumerate(texts):
         out_dir = field.run.query_dir(text)
         summary: dict[str, Any] = {
             "query": text, "encoder": field.encoder.name, **field.decoding_summary(),
             "canonical_phrases": list(cfg.decoding.canonical_phrases), "views": {},
         }
-        bar = tqdm(cameras, desc=f"query {text!r}", unit="view", disable=len(cameras) < 2 or not verbose)
-        maps = {camera.name: field.relevancy_maps(camera, folded)[0].cpu().numpy().astype(np.float32) for camera in bar}
+        maps = {name: rel[index] for name, rel in all_maps.items()}
         low = float(min(m.min() for m in maps.values()))
         high = float(max(max(m.max() for m in maps.values()), threshold))
         shown = []
@@ -185,7 +188,7 @@ def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: Pi
                 shown.append({"name": camera.name, "rel": rel, "mask": mask, "overlay": view_overlay})
         summary["colour_range"] = [round(low, 4), round(high, 4)]
         query_figure(out_dir / "figure.png", text, shown, threshold, low, high)
-        per_gaussian = field.gaussian_relevancy(folded)[0]
+        per_gaussian = per_gaussian_all[index]
         best = int(per_gaussian.argmax())
         summary["gaussian"] = {
             "position": [round(float(v), 5) for v in localize_3d(per_gaussian, field.means())],
@@ -193,8 +196,8 @@ def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: Pi
             "selected": int(segment(per_gaussian, threshold).sum()),
             "total": len(field.gaussians),
         }
-        if cfg.query.object_views > 0:
-            extraction = extract_object(field, folded)
+        if extractions is not None:
+            extraction = extractions[index]
             count = int(extraction.selected.sum())
             summary["object"] = {"gaussians": count, "candidates": extraction.candidates,
                                  "figure": "object.png" if count else None}
@@ -227,8 +230,7 @@ def export_query(run_dir: Path, texts: Sequence[str], out: Path, cfg: PipelineCo
     field = SemanticField.open(run_dir, cfg, runtime)
     threshold = field.threshold
     selected = np.zeros(len(field.gaussians), dtype=bool)
-    for text in texts:
-        extraction = extract_object(field, field.folded([text]))
+    for text, extraction in zip(texts, extract_objects(field, field.folded(texts), progress=True)):
         print(f"{text!r}: {int(extraction.selected.sum())} Gaussians (the connected part of {extraction.candidates} "
               f"with at least {cfg.query.extract_share:g} of their blending weight inside the masks r > {threshold:.3f})")
         selected |= extraction.selected

@@ -257,13 +257,13 @@ class ViewerSession:
         """Write the current query's object as a standard 3DGS PLY into RUN/exports/ (name from query and
         threshold): the Gaussians `sadgs export` selects (`sadgs.query.extract`) with the slider's threshold."""
         from sadgs.gaussians.ply import save_ply
-        from sadgs.query.extract import extract_object
+        from sadgs.query.extract import extract_objects
 
         with self.lock:
             folded, label, threshold = self._folded, self.label, self.threshold
         if folded is None or label is None or self.field is None:
             raise SadgsError("nothing to export: query a text or click an object first")
-        selected = extract_object(self.field, folded, threshold).selected
+        selected = extract_objects(self.field, folded, threshold)[0].selected
         count = int(selected.sum())
         if count == 0:
             raise SadgsError(f"no Gaussian puts {self.cfg.query.extract_share:g} of its blending weight inside the masks "
