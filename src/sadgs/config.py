@@ -203,12 +203,22 @@ class GSFLConfig:
     gate2: bool = True
     gate3: bool = True
     anchor_ema: bool = True
+    rounds: int = 3
+    """`lift` only: relabelling rounds (render π per training view, score, gate, recompute the votes from M');
+    τ_conf ramps from `tau_conf_start` to `tau_conf_end` over them (3: the start, middle and end of the paper's
+    ramp)."""
 
 
 @dataclass
 class SemanticConfig:
     """Semantic field training with frozen geometry (paper: 20k iterations)."""
 
+    method: Literal["distill", "lift"] = "distill"
+    """`distill`: the paper's SAD training of per-Gaussian features and φ (`iterations` Adam steps). `lift`: the
+    anchors put on the Gaussians in closed form, each Gaussian's blending-weight votes over the tracked masks
+    (one render and backward pass per training view; GSFL as `gsfl.rounds` relabelling rounds)."""
+    lift_objects: int = 8
+    """`lift`: the strongest objects kept per Gaussian (its distribution π renormalised over them)."""
     iterations: int = 20_000
     feature_dim: int = 16
     hidden_dim: int = 128

@@ -47,8 +47,8 @@ from sadgs.runs import RunFolder
 from sadgs.synthetic.spec import FAILURE_MODES
 
 
-def _gsfl(scfg: SemanticConfig, targets: str = "anchor", **changes: Any) -> SemanticConfig:
-    return dataclasses.replace(scfg, targets=targets, gsfl=dataclasses.replace(scfg.gsfl, **changes))
+def _gsfl(scfg: SemanticConfig, targets: str = "anchor", method: str = "distill", **changes: Any) -> SemanticConfig:
+    return dataclasses.replace(scfg, method=method, targets=targets, gsfl=dataclasses.replace(scfg.gsfl, **changes))
 
 
 VARIANTS: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {
@@ -61,9 +61,14 @@ VARIANTS: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {
     "SAD+GSFL w/o gate 2": lambda s: _gsfl(s, enabled=True, gate2=False),
     "SAD+GSFL w/o gate 3": lambda s: _gsfl(s, enabled=True, gate3=False),
     "SAD+GSFL w/o anchor EMA": lambda s: _gsfl(s, enabled=True, anchor_ema=False),
+    "lift": lambda s: _gsfl(s, method="lift", enabled=False),
+    "lift+GSFL": lambda s: _gsfl(s, method="lift", enabled=True),
+    "lift+GSFL w/o gate 1": lambda s: _gsfl(s, method="lift", enabled=True, gate1=False),
 }
-"""Benchmark variant → how it changes the semantic config (geometry and priors are shared). `SAD+GSFL` and the
-ablations keep the configured geometric term (`--semantic.gsfl.depth-term`); the two named ones set it."""
+"""Benchmark variant → how it changes the semantic config (geometry and priors are shared): `per-view`, `SAD`
+variants distil (`--semantic.method distill`), `lift` variants lift the anchors in closed form with GSFL as
+rounds. `SAD+GSFL` and the ablations keep the configured geometric term (`--semantic.gsfl.depth-term`); the two
+named ones set it."""
 
 DEFAULT_VARIANTS = ("per-view targets", "SAD only", "SAD+GSFL", "SAD+GSFL w/o gate 1", "SAD+GSFL w/o gate 2",
                     "SAD+GSFL w/o gate 3")

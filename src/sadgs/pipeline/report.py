@@ -77,6 +77,7 @@ def report_numbers(run: RunFolder) -> dict[str, Any]:
             "protocol": main.get("protocol"),
             "relevancy": main_result.get("relevancy", "canonical") if main_result else None,
             "per_query": per_query,
+            "method": semantic.get("method", "distill"),
             "iterations": semantic.get("iterations"),
             "targets": semantic.get("targets"),
             "gsfl": semantic.get("gsfl"),
@@ -159,10 +160,16 @@ def write_run_report(run: RunFolder) -> Path:
     semantic = _metrics(run, "semantic")
     if semantic:
         sem = numbers["semantic"]
-        lines += ["## Semantic field", "",
-                  f"{semantic.get('iterations')} iterations, targets `{semantic.get('targets')}`, GSFL "
-                  f"{'on' if semantic.get('gsfl') else 'off'}; loss {_fmt(semantic.get('loss_first_tenth'), 4)} → "
-                  f"{_fmt(semantic.get('loss_last_tenth'), 4)} ({_fmt(semantic.get('ms_per_iteration'), 0)} ms/iteration).", ""]
+        if semantic.get("method") == "lift":
+            summary = (f"Lifted (`--semantic.method lift`) in {_fmt(semantic.get('train_seconds'), 1)} s, "
+                       f"{semantic.get('rounds')} GSFL rounds, {semantic.get('objects_per_gaussian')} objects kept per "
+                       f"Gaussian; {_fmt(semantic.get('mask_agreement'), 1, 100)}% of the labelled training pixels "
+                       "render their tracked label's largest weight.")
+        else:
+            summary = (f"{semantic.get('iterations')} iterations, targets `{semantic.get('targets')}`, GSFL "
+                       f"{'on' if semantic.get('gsfl') else 'off'}; loss {_fmt(semantic.get('loss_first_tenth'), 4)} → "
+                       f"{_fmt(semantic.get('loss_last_tenth'), 4)} ({_fmt(semantic.get('ms_per_iteration'), 0)} ms/iteration).")
+        lines += ["## Semantic field", "", summary, ""]
         if sem["tracker_label_error_before"] is not None:
             t = semantic["gsfl_truth"]
             lines += [f"Tracker-label error vs ground truth: {_fmt(sem['tracker_label_error_before'], 2, 100)}% of tracker "

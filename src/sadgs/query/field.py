@@ -7,6 +7,7 @@ and relevancy per Gaussian through the folded fast path.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from sadgs.query.relevancy import FoldedQuery, QueryIndependent
 from sadgs.runs import RunFolder, text_cache_dir
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
-from sadgs.semantic.head import ProjectionHead
+from sadgs.semantic.head import AnchorMixture, Head
 
 
 MAX_QUERY_CHARS = 200
@@ -49,7 +50,7 @@ def check_query(text: str) -> str:
 class SemanticField:
     run: RunFolder
     gaussians: Gaussians
-    head: ProjectionHead
+    head: Head
     encoder_name: str
     cameras: list[Camera]
     cfg: PipelineConfig
@@ -88,8 +89,14 @@ class SemanticField:
             state = f"the semantic stage is {status}" if status else "no semantic stage"
             raise SadgsError(f"{run.root}: {state} (finish it with `sadgs semantic {run.root}` first)")
         semantic = run.root / "semantic"
-        gaussians = load_ply(semantic / "point_cloud.ply")
         head, encoder_name = load_head(semantic)
+        if isinstance(head, AnchorMixture):  # a lifted field: the frozen geometry and each Gaussian's π
+            from sadgs.semantic.lift import read_lift
+
+            gaussians = load_ply(run.root / "geometry" / "point_cloud.ply")
+            gaussians = dataclasses.replace(gaussians, features=read_lift(semantic, len(gaussians), head.feature_dim))
+        else:
+            gaussians = load_ply(semantic / "point_cloud.ply")
         if gaussians.features is None or gaussians.features.shape[1] != head.feature_dim:
             got = 0 if gaussians.features is None else gaussians.features.shape[1]
             raise input_error(
@@ -209,8 +216,8 @@ class SemanticField:
 
         trained = next((c for c in self.cameras if c.name == camera.name), camera)
         scale = math.sqrt(camera.width * camera.height / (trained.width * trained.height))
-        return render_gaussians(self.gaussians, [camera], channels="features", backend=self.runtime.backend,
-                                pixel_scale=scale).colors[0]
+        return render_gaussians(self.gaussians, [camera], channels="features", background=self.head.empty(),
+                                backend=self.runtime.backend, pixel_scale=scale).colors[0]
 
     @torch.no_grad()
     def render_rgb(self, camera: Camera) -> np.ndarray:

@@ -24,7 +24,7 @@ from typing import Optional, Union
 import numpy as np
 import torch
 
-from sadgs.semantic.head import ProjectionHead
+from sadgs.semantic.head import Head
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
 
@@ -110,7 +110,7 @@ def relevancy(features: ArrayLike, query: ArrayLike, canonical: ArrayLike, tempe
 
 
 @torch.no_grad()
-def relevancy_full(head: ProjectionHead, features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> torch.Tensor:
+def relevancy_full(head: Head, features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> torch.Tensor:
     """Reference path: φ(F) to D dims, then `relevancy`. Features (..., d) → (...), decoded in chunks."""
     param = next(head.parameters())
     f = _as_tensor(features, param)
@@ -143,7 +143,7 @@ class FoldedQuery:
     anchors' dots are query-independent like the canonical phrases'.
     """
 
-    def __init__(self, head: ProjectionHead, queries: ArrayLike, canonical: ArrayLike, temperature: float,
+    def __init__(self, head: Head, queries: ArrayLike, canonical: ArrayLike, temperature: float,
                  anchors: Optional[ArrayLike] = None, named: Optional[ArrayLike] = None) -> None:
         param = next(head.parameters())
         q = _as_tensor(queries, param)

@@ -28,7 +28,11 @@ class SemanticCommand:
         from sadgs.semantic.stage import run_semantic
 
         metrics = run_semantic(self.run_dir, self.semantic, start_runtime(self.runtime), resume=self.resume)
-        summary = f"semantic: {metrics['iterations']} iterations, loss {metrics['loss_first_tenth']:.4f} → {metrics['loss_last_tenth']:.4f}"
+        if metrics.get("method") == "lift":
+            summary = (f"semantic: lifted in {metrics['train_seconds']:.1f} s ({metrics['rounds']} GSFL rounds), "
+                       f"{100 * metrics['mask_agreement']:.1f}% of the labelled training pixels agree with the masks")
+        else:
+            summary = f"semantic: {metrics['iterations']} iterations, loss {metrics['loss_first_tenth']:.4f} → {metrics['loss_last_tenth']:.4f}"
         if metrics.get("gsfl_truth"):
             t = metrics["gsfl_truth"]
             summary += f"; GSFL fixed {t['fixed']}/{t['wrong']} wrong tracker pixels, broke {t['broken']}/{t['right']}"

@@ -120,7 +120,7 @@ class SemanticData:
 
         path = self.run.root / "priors" / "descriptions.json"
         texts = per_view_texts(read_descriptions(path), self.track_ids, self.scene.cameras, path)
-        encoder = self._encoder()
+        encoder = self.text_encoder()
         unique = sorted({t for per_view in texts for ts in per_view for t in ts})
         vectors = dict(zip(unique, encoder.encode(unique)))
         table = np.zeros((len(self.views), len(self.track_ids), self.anchor_dim), np.float32)
@@ -129,7 +129,8 @@ class SemanticData:
                 table[v, k] = unit_vector(np.mean([vectors[t] for t in ts], axis=0))
         return torch.from_numpy(table).to(self.device)
 
-    def _encoder(self):
+    def text_encoder(self):
+        """The anchors' text encoder (checked against their dimension), with the run's text cache."""
         from sadgs.priors.text_encoders import get_text_encoder
 
         encoder_cfg = dataclasses.replace(self.cfg.text_encoder, name=self.anchor_set.encoder)
@@ -143,10 +144,12 @@ class SemanticData:
         if not phrases:
             raise SadgsError("semantic.background_phrases is empty while semantic.background_weight > 0 "
                              "(give a phrase, e.g. --semantic.background-phrases background, or set the weight to 0)")
-        return torch.from_numpy(background_target(self._encoder(), phrases)).to(self.device)
+        return torch.from_numpy(background_target(self.text_encoder(), phrases)).to(self.device)
 
-    def render(self, view: TrainingView, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rendered features (H·W, d), row-major, and the H×W expected depth (no gradient)."""
+    def render(self, view: TrainingView, features: torch.Tensor,
+               background: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rendered features (H·W, d), row-major, over `background` (d,) (default zero), and the H×W expected
+        depth (no gradient)."""
         from sadgs.render import rasterize
 
         camera = view.camera
@@ -160,7 +163,8 @@ class SemanticData:
             view.K,
             camera.width,
             camera.height,
-            backgrounds=torch.zeros(1, features.shape[1], device=self.device),
+            backgrounds=(torch.zeros(1, features.shape[1], device=self.device) if background is None
+                         else background.reshape(1, -1).to(device=self.device, dtype=features.dtype)),
             backend=self.runtime.backend,
         )
         rendered = out.colors[0].reshape(-1, features.shape[1])

@@ -96,6 +96,11 @@ def depth_edge(depth: torch.Tensor, term: str) -> torch.Tensor:
     raise ValueError(f"unknown depth term {term!r} (absolute or relative)")
 
 
+def geometric_lambda(cfg: GSFLConfig) -> float:
+    """λ of the configured geometric term: `depth_lambda` (absolute) or `relative_depth_lambda` (relative)."""
+    return cfg.depth_lambda if cfg.depth_term == "absolute" else cfg.relative_depth_lambda
+
+
 def anchor_similarity(projected: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
     """(P, K) cosine similarity between each pixel's φ(F) and every anchor."""
     return F.normalize(projected, dim=-1, eps=1e-8) @ F.normalize(anchors, dim=-1, eps=1e-8).T
@@ -259,7 +264,7 @@ class GeoSemanticFeedback:
     @property
     def depth_lambda(self) -> float:
         """λ of the configured geometric term."""
-        return self.cfg.depth_lambda if self.cfg.depth_term == "absolute" else self.cfg.relative_depth_lambda
+        return geometric_lambda(self.cfg)
 
     @torch.no_grad()
     def refine(self, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor, foreground: torch.Tensor,

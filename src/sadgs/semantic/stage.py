@@ -14,6 +14,8 @@ from sadgs.config import SemanticConfig, settings_to_resume
 from sadgs.errors import SadgsError, input_error
 from sadgs.runs import RunFolder
 from sadgs.runtime import Runtime, start_runtime
+from sadgs.semantic.data import SemanticData
+from sadgs.semantic.lift import lift
 from sadgs.semantic.trainer import SemanticTrainer, read_checkpoint
 
 
@@ -41,6 +43,9 @@ def run_semantic(
     if semantic.gsfl.anchor_every is not None and semantic.gsfl.anchor_every < 1:
         raise SadgsError(f"--semantic.gsfl.anchor-every must be at least 1 iteration, got {semantic.gsfl.anchor_every} "
                          "(or leave it unset for --semantic.gsfl.anchor-every-fraction)")
+    if semantic.gsfl.rounds < 0 or semantic.lift_objects < 1:
+        raise SadgsError(f"--semantic.gsfl.rounds {semantic.gsfl.rounds} must be >= 0 and --semantic.lift-objects "
+                         f"{semantic.lift_objects} >= 1")
     if not 0 < semantic.gsfl.anchor_every_fraction <= 1:
         raise SadgsError(f"--semantic.gsfl.anchor-every-fraction must be in (0, 1], got {semantic.gsfl.anchor_every_fraction}")
     run = RunFolder(run_dir)
@@ -55,10 +60,15 @@ def run_semantic(
         run.refuse_unfinished("semantic", checkpoint_path, "delete RUN/semantic to start over")
     cfg = dataclasses.replace(run.load_config(), semantic=semantic)
     runtime = runtime or start_runtime(cfg.runtime)
-    trainer = SemanticTrainer(run, cfg, runtime)
+    if semantic.method == "lift":
+        data = SemanticData(run, cfg, runtime)  # its one-line errors come before the stage is marked running
+        work = lambda: lift(data, checkpoint, on_step=on_step, progress=progress)  # noqa: E731
+    else:
+        trainer = SemanticTrainer(run, cfg, runtime)
+        work = lambda: trainer.train(checkpoint, on_step=on_step, progress=progress)  # noqa: E731
     with run.stage("semantic") as record:
         run.save_config(cfg)
-        metrics = trainer.train(checkpoint, on_step=on_step, progress=progress)
+        metrics = work()
         for path in metrics.pop("outputs"):
             record.output(path)
         record.metrics.update({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
