@@ -4,9 +4,15 @@
 
 Keys: iterations, wall_s (the whole stage: loading, training, evaluation), train_s, it_per_s (training
 only), n_gaussians, psnr, ssim (held-out views), plus cpu_s (process CPU time: on a shared machine the
-steadier figure), the resolution, device, backend, torch threads and the 1-minute load average before and
-after. Uses the `paper` preset (3DGS defaults) with the given number of iterations; --device, --backend and
---threads are the run's `runtime` section (`sadgs.runtime`).
+steadier figure), the resolution, device, backend, torch threads, deterministic and the 1-minute load average
+before and after. Uses the `paper` preset (3DGS defaults) with the given number of iterations; --device,
+--backend, --threads and --deterministic are the run's `runtime` section (`sadgs.runtime`).
+
+Without --deterministic (the `paper` preset's default) the cpu backend's backward sums its tiles in whatever
+order its threads take them, so on 2 threads two runs differ from the first step and densification amplifies
+it: two runs of one commit on bird at --downscale 4 --iterations 1000 gave 24.77 and 24.40 dB, 11,393 and
+11,153 Gaussians. To compare two commits' PSNR and Gaussian count, pass --deterministic and the same --threads
+on both (or --threads 1).
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ def main() -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "cpu", "gsplat"])
     parser.add_argument("--threads", type=int, default=0, help="CPU threads (0 = torch's default)")
+    parser.add_argument("--deterministic", action="store_true",
+                        help="fixed-order gradient sums: the same PSNR and Gaussian count run to run (fixed threads)")
     parser.add_argument("--preset", default="paper", choices=["paper", "demo"])
     parser.add_argument("--out", type=Path, default=None, help="run folder to keep (default: a temporary one)")
     args = parser.parse_args()
@@ -42,7 +50,8 @@ def main() -> None:
     cfg = preset(args.preset)
     cfg = dataclasses.replace(
         cfg,
-        runtime=dataclasses.replace(cfg.runtime, device=args.device, backend=args.backend, threads=args.threads),
+        runtime=dataclasses.replace(cfg.runtime, device=args.device, backend=args.backend, threads=args.threads,
+                                    deterministic=args.deterministic or cfg.runtime.deterministic),
         data=dataclasses.replace(cfg.data, downscale=args.downscale),
         geometry=dataclasses.replace(cfg.geometry, iterations=args.iterations, checkpoint_every=0),
     )
@@ -66,6 +75,7 @@ def main() -> None:
         "device": metrics["device"],
         "backend": metrics["backend"],
         "torch_threads": torch.get_num_threads(),
+        "deterministic": runtime.deterministic,
         "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }
     json.dump(result, sys.stdout)
