@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,6 +31,29 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextmanager
+def atomic_folder(path: Path | str) -> Iterator[Path]:
+    """Yield a new empty folder next to `path`; if the block succeeds it takes the place of `path` (a folder
+    already there is moved aside first and removed after), else it is removed: a reader sees the old folder or
+    the whole new one, never a half-made one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    work.chmod(0o755)  # mkdtemp's 0700 would make the folder private unlike its neighbours
+    try:
+        yield work
+        if path.exists():
+            old = work.with_name(work.name + ".old")
+            os.replace(path, old)
+            os.replace(work, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(work, path)
+    finally:
+        if work.exists():
+            shutil.rmtree(work)
 
 
 def write_bytes(path: Path | str, data: bytes) -> None:

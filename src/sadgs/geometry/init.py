@@ -15,7 +15,8 @@ import torch
 from sadgs.config import DataConfig, GeometryConfig
 from sadgs.errors import input_error
 from sadgs.gaussians.model import Gaussians, num_sh_bases, rgb_to_sh0
-from sadgs.geometry.points import ImageSource, PointSet
+from sadgs.geometry.points import PointSet
+from sadgs.geometry.sift import ImageSource
 from sadgs.scene.types import Camera, Scene
 
 _MIN_DIST2 = 1e-7

@@ -14,21 +14,17 @@ Two ways, both in the capture's own world frame:
 
 from __future__ import annotations
 
-import os
-import re
-import shutil
-import tempfile
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Iterator, Optional, Sequence
+from typing import Annotated, Any, Optional, Sequence
 
 import numpy as np
 import tyro
 
 from sadgs.config import DataConfig, GeometryConfig, PresetName, TriangulationConfig, to_dict
 from sadgs.errors import input_error
+from sadgs.geometry.sift import SEED, ImageSource, colmap_names, extract_features, match_pairs, quiet_colmap, working_size
 from sadgs.scene.pycolmap_api import triangulation_unavailable
 from sadgs.scene.types import Camera, Scene
 
@@ -36,13 +32,6 @@ STAGE = "points"
 REPORT = "report.json"
 MODEL = Path("sparse") / "0"
 DATABASE = "database.db"
-SEED = 0
-"""COLMAP's RANSAC and triangulation seed: the same capture gives the same points."""
-MATCH_CHUNK = 64
-"""Pairs matched per pycolmap call, so the progress bar moves during matching."""
-
-ImageSource = Callable[[int], np.ndarray]
-"""The i-th camera's photo as (H, W, 3) uint8 at the camera's size (the training images in memory)."""
 
 
 @dataclass
@@ -202,42 +191,6 @@ def frustum_points(cameras: Sequence[Camera], images: ImageSource, bounds: np.nd
 
 
 # ---- triangulation with pycolmap ---------------------------------------------------------------------------
-@contextmanager
-def _quiet_colmap() -> Iterator[None]:
-    """COLMAP logs every step to stderr; keep its errors only (our bar and report say what happened)."""
-    import pycolmap
-
-    previous = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 2
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = previous
-
-
-def _colmap_names(cameras: Sequence[Camera]) -> list[str]:
-    """Image names for the database: COLMAP's pair lists are split at spaces, so whitespace becomes '_'."""
-    names = [re.sub(r"\s", "_", c.name) for c in cameras]
-    if len(set(names)) < len(names):
-        names = [f"{i:05d}_{name}" for i, name in enumerate(names)]
-    return names
-
-
-def working_size(cam: Camera, max_image_size: int) -> tuple[int, int]:
-    """The size SIFT sees: the camera's, shrunk so that the longer side is at most `max_image_size`."""
-    scale = min(1.0, max_image_size / max(cam.width, cam.height))
-    return max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
-
-
-def _working_gray(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    from PIL import Image
-
-    gray = Image.fromarray(image).convert("L")
-    if gray.size != size:
-        gray = gray.resize(size, Image.Resampling.BOX)
-    return np.ascontiguousarray(np.asarray(gray, dtype=np.uint8))
-
-
 def _fundamental(a: Camera, b: Camera, ka: np.ndarray, kb: np.ndarray) -> Optional[np.ndarray]:
     """F with x_b^T F x_a = 0 from the known poses (None for a pure rotation: no epipolar geometry)."""
     Ra, ta = a.world_to_camera[:3, :3], a.world_to_camera[:3, 3]
@@ -274,14 +227,14 @@ class _Views:
 
 
 def _build_views(cameras: Sequence[Camera], max_image_size: int) -> _Views:
-    sizes = [working_size(c, max_image_size) for c in cameras]
+    sizes = [working_size(c.width, c.height, max_image_size) for c in cameras]
     Ks = []
     for c, (w, h) in zip(cameras, sizes):
         K = c.K.copy()
         K[0] *= w / c.width
         K[1] *= h / c.height
         Ks.append(K)
-    return _Views(list(cameras), _colmap_names(cameras), sizes, Ks)
+    return _Views(list(cameras), colmap_names([c.name for c in cameras]), sizes, Ks)
 
 
 def _start_database(views: _Views, db_path: Path):
@@ -376,7 +329,7 @@ def triangulate(cameras: Sequence[Camera], images: ImageSource, extent: float, c
     import pycolmap
     from tqdm import tqdm
 
-    from sadgs.io import write_json
+    from sadgs.io import atomic_folder, write_json
 
     where = where or out_dir
     require_two_views(cameras, where)
@@ -385,48 +338,23 @@ def triangulate(cameras: Sequence[Camera], images: ImageSource, extent: float, c
     bounds, bounds_source = depth_bounds(cameras, extent)
     mode, pairs = choose_pairs(cameras, bounds, cfg)
     views = _build_views(cameras, cfg.max_image_size)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    work.chmod(0o755)  # mkdtemp's 0700 would make RUN/points private unlike the rest of the run
     seconds: dict[str, float] = {}
     bar = tqdm(total=len(cameras) + len(pairs) + 1, desc="points: features", disable=not progress,
                dynamic_ncols=True, mininterval=0.5)
-    try:
-        with _quiet_colmap():
+    with bar, atomic_folder(out_dir) as work:
+        with quiet_colmap():
             pycolmap.set_random_seed(SEED)
             db_path = work / DATABASE
             database, reconstruction = _start_database(views, db_path)
-            options = pycolmap.FeatureExtractionOptions()
-            options.sift.max_num_features = cfg.max_features
-            extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
             t = time.perf_counter()
-            for i in range(len(cameras)):
-                keypoints, descriptors = extractor.extract_from_uint8_array(_working_gray(images(i), views.sizes[i]))
-                keypoints = np.asarray(pycolmap.keypoints_to_matrix(keypoints), dtype=np.float32)
-                views.keypoints.append(keypoints)
-                database.write_keypoints(i + 1, keypoints)
-                database.write_descriptors(i + 1, descriptors)
-                bar.update(1)
-                bar.set_postfix(features=int(np.mean([len(k) for k in views.keypoints])), refresh=False)
+            views.keypoints = extract_features(database, images, views.sizes, cfg.max_features, bar)
             database.close()
             seconds["features"] = time.perf_counter() - t
 
             bar.set_description(f"points: matching ({mode})")
             t = time.perf_counter()
-            matching = pycolmap.FeatureMatchingOptions()
-            verification = pycolmap.TwoViewGeometryOptions()
-            verification.ransac.random_seed = SEED
-            pair_lines = [f"{views.names[a]} {views.names[b]}\n" for a, b in pairs]
-            (work / "pairs.txt").write_text("".join(pair_lines))
-            chunk_path = work / "pairs_chunk.txt"
-            for start in range(0, len(pair_lines), MATCH_CHUNK):
-                chunk_path.write_text("".join(pair_lines[start : start + MATCH_CHUNK]))
-                pycolmap.match_image_pairs(db_path, matching, pycolmap.ImportedPairingOptions(match_list_path=chunk_path),
-                                           verification, device=pycolmap.Device.cpu)
-                bar.update(min(MATCH_CHUNK, len(pair_lines) - start))
-            chunk_path.unlink(missing_ok=True)
+            verified = match_pairs(db_path, views.names, pairs, work, bar)
             database = pycolmap.Database.open(db_path)
-            verified = int(database.num_verified_image_pairs())
             median_epipolar = _check_poses_agree(views, database, cfg, where)
             database.close()
             seconds["matching"] = time.perf_counter() - t
@@ -470,13 +398,6 @@ def triangulate(cameras: Sequence[Camera], images: ImageSource, extent: float, c
             "settings": settings,
         }
         write_json(work / REPORT, report)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(work, out_dir)
-    finally:
-        bar.close()
-        if work.exists():
-            shutil.rmtree(work)
     return PointSet(points, colors, report)
 
 
