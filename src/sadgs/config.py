@@ -104,6 +104,53 @@ class TriangulationConfig:
     two-view RANSAC threshold: matches it verified lie within it of their own two-view geometry."""
 
 
+@dataclass
+class PosesConfig:
+    """Camera poses from the images alone: structure from motion with COLMAP (pycolmap) for `sadgs poses` and
+    the `poses` stage of `sadgs run` on a folder of photos or a video. SIFT, matching and COLMAP's incremental
+    mapper with COLMAP's own option defaults (pycolmap 4.2), except where a field says otherwise."""
+
+    max_image_size: int = 1000
+    """SIFT runs on the images shrunk so that their longer side is at most this many pixels (never enlarged);
+    the keypoints are stored at the full size, the poses are found for the full-size images. 1000 is the
+    issue's working size (COLMAP's own default is 3200)."""
+    max_features: int = 8192
+    """SIFT features kept per image, the strongest (COLMAP's `SiftExtraction.max_num_features`)."""
+    matching: Literal["auto", "exhaustive", "sequential"] = "auto"
+    """Which pairs are matched: `exhaustive` (all), `sequential` (each image with the next `overlap` in name
+    order, which for a video is time order, and with its quadratic neighbours, plus the loop pass of
+    `loop_every`). `auto`: sequential for a video; for photos, whose order says nothing, exhaustive up to
+    `exhaustive_max` images and sequential above."""
+    exhaustive_max: int = 50
+    """The most photos `auto` matches exhaustively. Exhaustive matching costs (n − 1)/2 pairs per image, growing
+    with n; at 50 that is 24.5, twice the sequential rule's 12 or so: beyond it the cost per image keeps growing
+    (COLMAP's automatic reconstructor, made for a GPU, matches exhaustively below 200)."""
+    overlap: int = 10
+    """Sequential partners per image (COLMAP's `SequentialMatching.overlap`)."""
+    quadratic_overlap: bool = True
+    """Also match each image with the ones 2, 4, 8, ... 2^(overlap-1) after it (COLMAP's
+    `SequentialMatching.quadratic_overlap`)."""
+    loop_every: int = 10
+    """Sequential matching also matches every `loop_every`-th image with all the others of that subset, so a
+    path that comes back to where it started is closed. It stands in for COLMAP's vocabulary-tree loop
+    detection, which needs a vocabulary file from the internet; 10 is COLMAP's `loop_detection_period`.
+    0 = no loop pass."""
+    camera_model: Literal["SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"] = "SIMPLE_RADIAL"
+    """The COLMAP camera model solved for (COLMAP's default); the images written are undistorted to PINHOLE."""
+    single_camera: bool = True
+    """One camera shared by every image (a video, or photos from one camera at one zoom), which also requires
+    one image size; False gives each image its own (COLMAP's default, for photos from mixed cameras)."""
+    focal_factor: float = 1.2
+    """Without an EXIF focal length, the focal length starts at this times the longer image side (COLMAP's
+    `ImageReader.default_focal_length_factor`); with one, the EXIF value is the prior."""
+    min_registered: float = 0.5
+    """Fewer registered images than this share of the input is an error (the images hardly overlap); above it
+    the unregistered ones are left out with a warning. Below half, most of the capture would be lost."""
+    frames: int = 300
+    """A video is cut into this many equal segments and the sharpest frame of each (variance of the Laplacian)
+    is kept, so blurred frames are skipped (nerfstudio's `ns-process-data video` targets 300 frames)."""
+
+
 InitName = Literal["auto", "sparse", "triangulate", "frustum", "random"]
 
 
@@ -402,6 +449,7 @@ class PipelineConfig:
     preset: PresetName = "paper"
     """The preset these values started from."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)

@@ -16,9 +16,18 @@ from sadgs.errors import SadgsError, input_error
 from sadgs.scene.images import load_image
 from sadgs.scene.types import Camera, Scene
 
-__all__ = ["Camera", "Scene", "detect_format", "load_image", "load_scene"]
+__all__ = ["Camera", "Scene", "detect_format", "has_poses", "load_image", "load_scene"]
 
 FORMATS = ("colmap", "llff", "transforms")
+
+
+def has_poses(root: Path) -> bool:
+    """Whether a folder holds poses in a format sadgs reads (complete or not: the loader names what is missing)."""
+    from sadgs.scene.colmap import find_sparse_dir
+
+    root = Path(root)
+    return (find_sparse_dir(root) is not None or (root / "poses_bounds.npy").is_file()
+            or (root / "transforms.json").is_file())
 
 
 def detect_format(root: Path) -> str:
@@ -40,7 +49,8 @@ def detect_format(root: Path) -> str:
     raise input_error(
         root,
         "no poses found",
-        "expected sparse/0 (COLMAP), poses_bounds.npy (LLFF) or transforms.json (nerfstudio / instant-ngp)",
+        "expected sparse/0 (COLMAP), poses_bounds.npy (LLFF) or transforms.json (nerfstudio / instant-ngp); "
+        "`sadgs poses` finds them for a folder of photos or a video",
     )
 
 
