@@ -271,6 +271,7 @@ def test_a_video_keeps_its_sharp_frames(shared_data, tmp_path):
 
 
 @pytest.mark.shared
+@pytest.mark.slow
 def test_two_places_make_two_models_and_the_largest_is_kept(shared_data, tmp_path):
     """14 fern photos and 10 bird frames (turned, cropped and resized to fern's 504×378): the mapper makes two
     models; the fern one is kept and the warning names the 10 bird frames it drops. Asking for 60% registered
@@ -311,3 +312,40 @@ def test_bird_from_its_frames_alone(shared_data, tmp_path):
     errors = _against_shipped(out, shared_data / "bird")
     assert errors["median_rotation_deg"] <= 1.0 and errors["median_position"] <= 0.01, errors
     print(json.dumps(errors))
+
+
+# ---- sadgs run on photos -----------------------------------------------------------------------------------
+@pytest.mark.shared
+@pytest.mark.slow
+def test_run_on_photos_finds_their_poses_first_and_resumes(shared_data, tmp_path):
+    """`sadgs run` on fern's photos alone: the poses stage writes RUN/poses, the capture the other stages (and
+    later commands) read; a rerun skips every stage; the run's poses belong to their photos and settings."""
+    photos = _photos(shared_data / "fern" / "images_8", tmp_path / "fern_photos")
+    masks = tmp_path / "object_mask"  # the user's tracks: the left and right halves of every photo
+    masks.mkdir()
+    ids = np.ones((378, 504), np.uint8)
+    ids[:, 252:] = 2
+    for path in photos.iterdir():
+        Image.fromarray(ids).save(masks / f"{path.stem}.png")
+    descriptions = tmp_path / "descriptions.json"
+    descriptions.write_text(json.dumps({"format": "sadgs-descriptions/1", "tracks": {
+        "1": [{"view": "image001.png", "text": "a green fern"}], "2": [{"view": "image001.png", "text": "a brown wall"}]}}))
+    run = tmp_path / "run"
+    flags = ["--preset", "demo", "--data.downscale", "4", "--geometry.iterations", "20", "--semantic.iterations", "10",
+             "--priors.masks", f"import-gg:{masks}", "--priors.describer", f"file:{descriptions}"]
+    result = sadgs("run", photos, "--out", run, *flags)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "sadgs run: [1/4] poses: running" in result.stdout and "poses: 20 of 20 images registered" in result.stdout
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert [manifest["stages"][s]["status"] for s in ("poses", "geometry", "priors", "semantic")] == ["complete"] * 4
+    assert manifest["data"] == str((run / "poses").resolve()) and manifest["stages"]["poses"]["metrics"]["source"] == str(photos.resolve())
+    assert sadgs("inspect", run / "poses").returncode == 0
+    assert json.loads((run / "geometry" / "metrics.json").read_text())["resolution"] == [124, 93]  # 497×372 / 4
+
+    again = sadgs("run", photos, "--out", run, *flags)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("complete, skipped") == 4, again.stdout
+    one_line_error(sadgs("run", photos, "--out", run, *flags, "--poses.max-features", "1000"),
+                   "the poses stage is complete and was made with other settings", "poses.max_features 8192 → 1000")
+    other = _photos(shared_data / "fern" / "images_8", tmp_path / "other_photos")
+    one_line_error(sadgs("run", other, "--out", run, *flags), f"its poses were made from {photos.resolve()}")

@@ -1,6 +1,7 @@
-"""`sadgs run DATA --out RUN`: geometry → priors → semantic → (queries) → (eval), resumable.
+"""`sadgs run DATA --out RUN`: (poses) → geometry → priors → semantic → (queries) → (eval), resumable.
 
-Each stage is skipped when the run folder says it is complete (`RunFolder.is_complete`: marked complete and
+DATA without poses (a folder of photos, or a video) first gets them: the `poses` stage writes the capture
+RUN/poses (`sadgs.geometry.poses`), which the later stages and commands on the run read. Each stage is skipped when the run folder says it is complete (`RunFolder.is_complete`: marked complete and
 every recorded output still on disk). A stage left `running` or `interrupted` with a checkpoint (geometry,
 semantic) continues from it; any other incomplete stage is redone. The stages are called through their
 Python entry points (`run_geometry`, `run_priors`, `run_semantic`, `run_query`, `evaluate_run`).
@@ -23,6 +24,7 @@ from sadgs.config import (
     EvaluationConfig,
     GeometryConfig,
     PipelineConfig,
+    PosesConfig,
     PresetName,
     PriorsConfig,
     QueryConfig,
@@ -49,9 +51,10 @@ def _resumable(run: RunFolder, stage: str) -> bool:
     return run.stage_status(stage) in ("running", "interrupted") and (run.root / stage / "checkpoint.pt").is_file()
 
 
-STAGE_SECTIONS = {"geometry": ("data", "geometry"), "priors": ("priors", "text_encoder", "anchors"), "semantic": ("semantic",)}
+STAGE_SECTIONS = {"poses": ("poses",), "geometry": ("data", "geometry"), "priors": ("priors", "text_encoder", "anchors"), "semantic": ("semantic",)}
 """The config sections each stage was made with: they stay as recorded while the stage is complete (the masks
-and the semantic field must keep the resolution the geometry was trained at, the field its anchors)."""
+and the semantic field must keep the resolution the geometry was trained at, the field its anchors, every stage
+the poses)."""
 
 
 def prepare_config(run: RunFolder, cfg: PipelineConfig, data: Path) -> PipelineConfig:
@@ -198,26 +201,60 @@ def run_pipeline(
     """Run (or resume) every stage of a run folder; returns {stage: seconds} of the stages this call ran.
 
     Everything that can fail on the user's input is checked first (`preflight`), so a bad flag fails in
-    seconds, not after geometry has trained. `stop_after` ends the pipeline after the named stage (the
-    benchmark shares geometry and priors)."""
+    seconds, not after geometry has trained; when `data` has no poses, the checks that read the capture run
+    once the poses stage has made it. `stop_after` ends the pipeline after the named stage (the benchmark
+    shares geometry and priors)."""
     from sadgs.errors import SadgsError, input_error
     from sadgs.evaluation.protocols import get_protocol
     from sadgs.evaluation.run_eval import eval_stage_name, evaluate_run
+    from sadgs.geometry.frames import needs_poses
+    from sadgs.geometry.poses import STAGE as POSES
+    from sadgs.geometry.poses import check_source, poses_stage
     from sadgs.pipeline.report import write_run_report
     from sadgs.runtime import start_runtime
 
-    data, run = Path(data), RunFolder(out)
-    if not data.is_dir():
-        raise input_error(data, "scene folder not found", "pass a COLMAP, LLFF or transforms.json scene folder")
+    source, run = Path(data), RunFolder(out)
+    if not source.exists():
+        raise input_error(source, "scene folder not found", "pass a COLMAP, LLFF or transforms.json scene folder, "
+                          "a folder of photos or a video")
     labels = cfg.evaluation.labels
     if labels is not None:
         get_protocol(cfg.evaluation.protocol)
         if not Path(labels).is_dir():
             raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
         cfg = dataclasses.replace(cfg, evaluation=dataclasses.replace(cfg.evaluation, labels=Path(labels).resolve()))
+    find_poses = needs_poses(source)
+    data = run.root / POSES if find_poses else source
+    if find_poses:
+        check_source(run, source)
     run.check_scene(data)
     runtime = start_runtime(cfg.runtime)
     cfg = prepare_config(run, cfg, data)
+    names = [*([POSES] if find_poses else []), "geometry", "priors", "semantic", *(["query"] if queries else []),
+             *([eval_stage_name(cfg.evaluation.protocol)] if labels is not None else [])]
+    if stop_after is not None and stop_after not in names:
+        raise SadgsError(f"unknown stage {stop_after!r} to stop after (stages: {', '.join(names)})")
+    seconds: dict[str, float] = {}
+
+    def step(name: str, work: Callable[[], Any], complete: Callable[[], bool]) -> bool:
+        """Run one stage unless complete; True when the pipeline stops after it."""
+        prefix = f"[{names.index(name) + 1}/{len(names)}] {name}"
+        upstream_ran = any(stage in seconds for stage in STAGE_SECTIONS)
+        if complete() and not upstream_ran:  # a redone stage's successors are made again from its outputs
+            _say(f"{prefix}: complete, skipped")
+        else:
+            _say(f"{prefix}: {'resuming' if _resumable(run, name) else 'running'}")
+            started = time.perf_counter()
+            work()
+            seconds[name] = round(time.perf_counter() - started, 2)
+            _say(f"{prefix}: done in {seconds[name]:.1f} s")
+        return name == stop_after
+
+    if find_poses:  # the capture the other checks read is this stage's output
+        run.save_config(cfg)
+        if step(POSES, lambda: poses_stage(run, source, cfg.poses, progress=progress), lambda: run.is_complete(POSES)):
+            write_run_report(run)
+            return seconds
     cfg = preflight(data, run, cfg, queries)
     run.save_config(cfg)
     if not run.manifest().get("data"):
@@ -236,21 +273,8 @@ def run_pipeline(
                       lambda: evaluate_run(run.root, evaluation.protocol, Path(evaluation.labels), evaluation.frames, cfg,
                                            runtime, progress=progress),
                       lambda: eval_complete(run, cfg)))
-    if stop_after is not None and stop_after not in [s[0] for s in steps]:
-        raise SadgsError(f"unknown stage {stop_after!r} to stop after (stages: {', '.join(s[0] for s in steps)})")
-    seconds: dict[str, float] = {}
-    for index, (name, work, complete) in enumerate(steps, 1):
-        prefix = f"[{index}/{len(steps)}] {name}"
-        upstream_ran = any(stage in seconds for stage in STAGE_SECTIONS)
-        if complete() and not upstream_ran:  # a redone stage's successors are made again from its outputs
-            _say(f"{prefix}: complete, skipped")
-        else:
-            _say(f"{prefix}: {'resuming' if _resumable(run, name) else 'running'}")
-            started = time.perf_counter()
-            work()
-            seconds[name] = round(time.perf_counter() - started, 2)
-            _say(f"{prefix}: done in {seconds[name]:.1f} s")
-        if name == stop_after:
+    for name, work, complete in steps:
+        if step(name, work, complete):
             break
     write_run_report(run)
     return seconds
@@ -258,12 +282,13 @@ def run_pipeline(
 
 @dataclass
 class RunCommand:
-    """Run every stage on a capture: geometry → priors → semantic → (queries) → (eval with --labels). Stages
-    whose outputs are complete are skipped, so rerunning an interrupted command resumes it. Bad input fails
-    before the first stage starts."""
+    """Run every stage on a capture: (poses) → geometry → priors → semantic → (queries) → (eval with --labels).
+    Stages whose outputs are complete are skipped, so rerunning an interrupted command resumes it. Bad input
+    fails before the first stage starts (before the second, for photos or a video without poses)."""
 
     scene: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA")]
-    """Capture folder (COLMAP, LLFF or transforms.json)."""
+    """Capture folder (COLMAP, LLFF or transforms.json); or a folder of photos or a video without poses, whose
+    poses `sadgs poses` finds first into RUN/poses (see `--poses.*`)."""
     out: Path
     """Run folder (created, or resumed when it exists: then its recorded config is the starting point)."""
     evaluation: Annotated[EvaluationConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=EvaluationConfig)
@@ -274,6 +299,7 @@ class RunCommand:
     """Starting values of a new run: `paper` (the paper's models, CLIP text space, and iterations), `offline` (the
     paper's iterations with what pip installs: MiniLM, the capture's own tracks) or `demo` (small and fast)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
@@ -302,6 +328,7 @@ class ConfigCommand:
     preset: PresetName = "paper"
     """The preset to print when no run folder is given (`paper`, `offline` or `demo`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
     data: DataConfig = field(default_factory=DataConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     priors: PriorsConfig = field(default_factory=PriorsConfig)
