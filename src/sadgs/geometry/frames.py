@@ -58,7 +58,7 @@ class Frames:
     focals: list[Optional[float]]
     """EXIF focal length in pixels per image, None where the file has none (always, for a video)."""
     report: dict[str, Any] = field(default_factory=dict)
-    """What the reading found (a video's decoded and kept frames)."""
+    """A video's decoded and kept frames and their sharpness (empty for photos)."""
 
 
 def image_folder(path: Path) -> Optional[Path]:
@@ -146,13 +146,13 @@ def read_frames(source: Path, cfg: PosesConfig, folder: Path, *, progress: bool 
             if size != sizes[0]:
                 raise input_error(photos / name, f"is {size[0]}x{size[1]} but {originals[0]} is {sizes[0][0]}x{sizes[0][1]}: "
                                   "one shared camera needs one image size",
-                                  "resize the photos to one size, or pass --poses.single-camera False to give each its own camera")
+                                  "resize the photos to one size, or pass --poses.no-single-camera to give each its own camera")
     folder.mkdir(parents=True, exist_ok=True)
     names = colmap_names(originals)
     for original, name in zip(originals, names):
         (folder / name).symlink_to((photos / original).resolve())
     focals = [exif_focal_px(photos / name, *size) for name, size in zip(originals, sizes)]
-    return Frames("images", source, folder, names, sizes, focals, {"folder": str(photos)})
+    return Frames("images", source, folder, names, sizes, focals)
 
 
 def _require_enough(where: Path, count: int, what: str) -> None:

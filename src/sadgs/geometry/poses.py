@@ -23,7 +23,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import tyro
@@ -73,7 +73,7 @@ def sequential_pairs(n: int, cfg: PosesConfig) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def pose_pairs(n: int, kind: str, cfg: PosesConfig) -> tuple[str, list[tuple[int, int]]]:
+def pose_pairs(n: int, kind: Literal["images", "video"], cfg: PosesConfig) -> tuple[str, list[tuple[int, int]]]:
     """The matching mode (`auto` resolved for a source of `kind`, see `PosesConfig.matching`) and its pairs (i < j)."""
     mode = cfg.matching
     if mode == "auto":
@@ -314,8 +314,8 @@ def check_source(run: Any, source: Path) -> None:
                           "pass the same source, or another --out for a new run")
 
 
-def poses_stage(run: Any, source: Path, cfg: PosesConfig, *, progress: bool = True) -> Path:
-    """RUN/poses/ of `run` made from `source`, recorded as the run's `poses` stage; returns the capture folder."""
+def poses_stage(run: Any, source: Path, cfg: PosesConfig, *, progress: bool = True) -> None:
+    """RUN/poses/ of `run` (a `sadgs.runs.RunFolder`) made from `source`, recorded as the run's `poses` stage."""
     out = run.root / STAGE
     with run.stage(STAGE) as record:
         report = make_capture(source, out, cfg, progress=progress)
@@ -324,7 +324,6 @@ def poses_stage(run: Any, source: Path, cfg: PosesConfig, *, progress: bool = Tr
         record.metrics.update({k: report[k] for k in ("source", "images", "registered", "mean_reprojection_error_px",
                                                        "mean_track_length", "seconds_per_image")})
     print(summary(report), flush=True)
-    return out
 
 
 @dataclass
