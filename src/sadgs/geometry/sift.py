@@ -89,7 +89,8 @@ def extract_features(database: Any, images: ImageSource, sizes: Sequence[tuple[i
 
 def match_pairs(db_path: Path, names: Sequence[str], pairs: Sequence[tuple[int, int]], work: Path, bar: Any) -> int:
     """Match and verify the image pairs (indices into `names`, the database's names) with COLMAP's defaults,
-    `MATCH_CHUNK` at a time; the list goes to `work/pairs.txt`. Returns the number of verified pairs."""
+    `MATCH_CHUNK` at a time; the list goes to `work/pairs.txt`. Returns the number of pairs whose matches a
+    two-view geometry verified (COLMAP's own count of "verified" pairs includes those it rejected)."""
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -106,6 +107,7 @@ def match_pairs(db_path: Path, names: Sequence[str], pairs: Sequence[tuple[int, 
     chunk_path.unlink(missing_ok=True)
     database = pycolmap.Database.open(db_path)
     try:
-        return int(database.num_verified_image_pairs())
+        _, geometries = database.read_two_view_geometries()
+        return sum(len(geometry.inlier_matches) > 0 for geometry in geometries)
     finally:
         database.close()
