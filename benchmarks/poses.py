@@ -1,6 +1,6 @@
 """Benchmark `sadgs poses` on real captures with their poses stripped; print one JSON object.
 
-    python benchmarks/poses.py --fern ../shared/data/fern --bird ../shared/data/bird --iterations 800
+    python benchmarks/poses.py --fern ../shared/data/fern --bird ../shared/data/bird --iterations 800 --seeds 3
 
 Per capture, its photos alone (fern: images_8, 504×378; bird: images, 544×960) are copied into a folder and
 given to the installed `sadgs poses` with its defaults (1000-px working size), then:
@@ -11,9 +11,10 @@ given to the installed `sadgs poses` with its defaults (1000-px working size), t
   (`Scene.extent`: 1.1 × the largest distance of a training camera from their mean), in all and along / across
   the line of sight; where the shipped model gives each image its own focal length, the correlation of the
   along-sight offset with it (a focal length traded for depth moves a camera along its line of sight);
-- `geometry`: test PSNR of `sadgs geometry` (demo preset, `--iterations`) on the shipped capture and on the
-  recovered one at the same size, about 250 px on the longer side (the `--data.downscale` of each is printed),
-  the same test views (every 8th name), and the difference.
+- `geometry`: test PSNR of `sadgs geometry` (demo preset, `--iterations`, `--seeds` seeds: at a few hundred
+  iterations one seed's PSNR moves by tenths of a dB) on the shipped capture and on the recovered one at the
+  same size, about 250 px on the longer side (the `--data.downscale` of each is printed), the same test views
+  (every 8th name): per seed, their mean and the difference of the means.
 `goals` checks the issue's: every image registered, median rotation error ≤ 1°, median position error ≤ 1% of
 the extent, PSNR within 0.5 dB, ≤ 2 s per image.
 """
@@ -60,14 +61,21 @@ def _downscale(data: Path) -> int:
     return min(range(1, 33), key=lambda n: abs(side(n) - TARGET_SIDE))
 
 
-def _geometry(data: Path, downscale: int, iterations: int, run: Path) -> dict:
-    started = time.perf_counter()
-    _sadgs("geometry", data, "--out", run, "--preset", "demo", "--data.downscale", downscale,
-           "--geometry.iterations", iterations)
-    metrics = json.loads((run / "geometry" / "metrics.json").read_text())
-    return {"downscale": downscale, "resolution": metrics["resolution"], "psnr": metrics["psnr"],
-            "ssim": metrics["ssim"], "test_views": metrics["n_test_views"], "init": metrics["init"]["method"],
-            "initial_points": metrics["init"]["points"], "wall_s": round(time.perf_counter() - started, 1)}
+def _geometry(data: Path, iterations: int, seeds: int, runs: Path) -> dict:
+    """`sadgs geometry` on `data` once per seed, each into its own run folder under `runs`."""
+    downscale = _downscale(data)
+    psnr, wall = [], []
+    for seed in range(seeds):
+        started = time.perf_counter()
+        run = runs / f"seed{seed}"
+        _sadgs("geometry", data, "--out", run, "--preset", "demo", "--data.downscale", downscale,
+               "--geometry.iterations", iterations, "--geometry.seed", seed)
+        metrics = json.loads((run / "geometry" / "metrics.json").read_text())
+        psnr.append(round(metrics["psnr"], 3))
+        wall.append(round(time.perf_counter() - started, 1))
+    return {"downscale": downscale, "resolution": metrics["resolution"], "test_views": metrics["n_test_views"],
+            "init": metrics["init"]["method"], "initial_points": metrics["init"]["points"], "psnr_per_seed": psnr,
+            "psnr_mean": round(float(np.mean(psnr)), 3), "psnr_std": round(float(np.std(psnr)), 3), "wall_s": wall}
 
 
 def _focal_correlation(recovered, reference) -> float | None:
@@ -86,7 +94,7 @@ def _focal_correlation(recovered, reference) -> float | None:
     return round(float(np.corrcoef(along, focals)[0, 1]), 3)
 
 
-def capture_figures(name: str, shipped: Path, images: Path, work: Path, iterations: int) -> dict:
+def capture_figures(name: str, shipped: Path, images: Path, work: Path, iterations: int, seeds: int) -> dict:
     from sadgs.config import DataConfig
     from sadgs.geometry.pose_error import pose_errors
     from sadgs.scene import load_scene
@@ -121,10 +129,12 @@ def capture_figures(name: str, shipped: Path, images: Path, work: Path, iteratio
         "along_sight_vs_shipped_focal_correlation": _focal_correlation(recovered.cameras, reference.cameras)}
     print(json.dumps({name: figures}), file=sys.stderr, flush=True)
     if iterations > 0:
-        ours = _geometry(data, _downscale(data), iterations, work / f"{name}_run_recovered")
-        theirs = _geometry(shipped, _downscale(shipped), iterations, work / f"{name}_run_shipped")
+        ours = _geometry(data, iterations, seeds, work / f"{name}_runs_recovered")
+        theirs = _geometry(shipped, iterations, seeds, work / f"{name}_runs_shipped")
         figures["geometry"] = {"iterations": iterations, "preset": "demo", "shipped": theirs, "recovered": ours,
-                               "psnr_recovered_minus_shipped_db": round(ours["psnr"] - theirs["psnr"], 3)}
+                               "psnr_recovered_minus_shipped_db": round(ours["psnr_mean"] - theirs["psnr_mean"], 3),
+                               "per_seed_difference_db": [round(a - b, 3) for a, b in zip(ours["psnr_per_seed"],
+                                                                                          theirs["psnr_per_seed"])]}
     return figures
 
 
@@ -133,6 +143,7 @@ def main() -> None:
     parser.add_argument("--fern", type=Path, required=True)
     parser.add_argument("--bird", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=800, help="geometry iterations per run (0: skip)")
+    parser.add_argument("--seeds", type=int, default=3, help="geometry runs per capture (seeds 0, 1, ...)")
     parser.add_argument("--out", type=Path, default=None, help="folder to keep the captures and runs in")
     args = parser.parse_args()
 
@@ -144,7 +155,7 @@ def main() -> None:
         result: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_1min_start": _load(), "pycolmap": pycolmap.__version__},
                         "captures": {}}
         for name, shipped, images in (("fern", args.fern, args.fern / "images_8"), ("bird", args.bird, args.bird / "images")):
-            result["captures"][name] = capture_figures(name, shipped, images, work, args.iterations)
+            result["captures"][name] = capture_figures(name, shipped, images, work, args.iterations, args.seeds)
         result["machine"]["load_avg_1min_end"] = _load()
     goals = {}
     for name, figures in result["captures"].items():
