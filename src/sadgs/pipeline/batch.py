@@ -96,26 +96,25 @@ def run_task(task: Task, attempt: int) -> dict[str, Any]:
 def task_complete(task: Task) -> bool:
     """Whether `run_pipeline` would skip every step of this task: the same checks it makes before each stage."""
     from sadgs.evaluation.run_eval import eval_stage_name
-    from sadgs.pipeline.run import STAGE_SECTIONS, eval_complete, prepare_config, queries_complete
+    from sadgs.pipeline.run import eval_complete, prepare_config, queries_complete, run_capture, stage_names
 
     run = RunFolder(task.root)
-    if not Path(task.data).is_dir() or not run.has_config() or not (task.root / "report.json").is_file():
+    if not Path(task.data).exists() or not run.has_config() or not (task.root / "report.json").is_file():
         return False  # a missing capture (e.g. a generated scene that was deleted) is made again by `prepare`
     try:
-        run.check_scene(task.data)
-        cfg = prepare_config(run, task.cfg, task.data)
+        find_poses, data = run_capture(run, Path(task.data))
+        run.check_scene(data)
+        cfg = prepare_config(run, task.cfg, data)
     except SadgsError:  # the run would refuse: running it reports why
         return False
-    steps: list[tuple[str, Callable[[], bool]]] = [(stage, lambda stage=stage: run.is_complete(stage))
-                                                   for stage in STAGE_SECTIONS]
-    if task.queries:
-        steps.append(("query", lambda: queries_complete(run, task.queries, cfg)))
-    if cfg.evaluation.labels is not None:
-        steps.append((eval_stage_name(cfg.evaluation.protocol), lambda: eval_complete(run, cfg)))
-    names = [name for name, _ in steps]
+    checks: dict[str, Callable[[], bool]] = {
+        "query": lambda: queries_complete(run, task.queries, cfg),
+        eval_stage_name(cfg.evaluation.protocol): lambda: eval_complete(run, cfg),
+    }
+    names = stage_names(find_poses, bool(task.queries), cfg)
     if task.stop_after in names:
-        steps = steps[:names.index(task.stop_after) + 1]
-    return all(complete() for _, complete in steps)
+        names = names[:names.index(task.stop_after) + 1]
+    return all(checks[name]() if name in checks else run.is_complete(name) for name in names)
 
 
 # ---- where scenes run -----------------------------------------------------------------------------------

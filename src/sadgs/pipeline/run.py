@@ -57,6 +57,29 @@ and the semantic field must keep the resolution the geometry was trained at, the
 the poses)."""
 
 
+def run_capture(run: RunFolder, source: Path) -> tuple[bool, Path]:
+    """(whether the run finds the poses first, the capture the later stages read): a source without poses
+    (photos, a video) is read through the run's poses stage output; another source than the one the poses were
+    made from is a one-line error."""
+    from sadgs.geometry.frames import needs_poses
+    from sadgs.geometry.poses import STAGE as POSES
+    from sadgs.geometry.poses import check_source
+
+    if not needs_poses(source):
+        return False, Path(source)
+    check_source(run, source)
+    return True, run.root / POSES
+
+
+def stage_names(find_poses: bool, queries: bool, cfg: PipelineConfig) -> list[str]:
+    """The stages a run goes through, in order (the batch's completeness test walks the same list)."""
+    from sadgs.evaluation.run_eval import eval_stage_name
+    from sadgs.geometry.poses import STAGE as POSES
+
+    return [*([POSES] if find_poses else []), "geometry", "priors", "semantic", *(["query"] if queries else []),
+            *([eval_stage_name(cfg.evaluation.protocol)] if cfg.evaluation.labels is not None else [])]
+
+
 def prepare_config(run: RunFolder, cfg: PipelineConfig, data: Path) -> PipelineConfig:
     """The config this invocation runs with: the given one, with the sections of complete stages as recorded.
 
@@ -207,9 +230,8 @@ def run_pipeline(
     from sadgs.errors import SadgsError, input_error
     from sadgs.evaluation.protocols import get_protocol
     from sadgs.evaluation.run_eval import eval_stage_name, evaluate_run
-    from sadgs.geometry.frames import needs_poses
     from sadgs.geometry.poses import STAGE as POSES
-    from sadgs.geometry.poses import check_source, poses_stage
+    from sadgs.geometry.poses import poses_stage
     from sadgs.pipeline.report import write_run_report
     from sadgs.runtime import start_runtime
 
@@ -223,15 +245,11 @@ def run_pipeline(
         if not Path(labels).is_dir():
             raise input_error(labels, "labels folder not found", "pass the folder of frame_*.json (LERF-OVS) or the 3D-OVS scene")
         cfg = dataclasses.replace(cfg, evaluation=dataclasses.replace(cfg.evaluation, labels=Path(labels).resolve()))
-    find_poses = needs_poses(source)
-    data = run.root / POSES if find_poses else source
-    if find_poses:
-        check_source(run, source)
+    find_poses, data = run_capture(run, source)
     run.check_scene(data)
     runtime = start_runtime(cfg.runtime)
     cfg = prepare_config(run, cfg, data)
-    names = [*([POSES] if find_poses else []), "geometry", "priors", "semantic", *(["query"] if queries else []),
-             *([eval_stage_name(cfg.evaluation.protocol)] if labels is not None else [])]
+    names = stage_names(find_poses, bool(queries), cfg)
     if stop_after is not None and stop_after not in names:
         raise SadgsError(f"unknown stage {stop_after!r} to stop after (stages: {', '.join(names)})")
     seconds: dict[str, float] = {}
