@@ -13,11 +13,13 @@ Two ground truths, both scored in one run:
   object and the table as whichever surface it is nearer.
 Precision = the opacity of the selected Gaussians in the object / the opacity selected; recall = the opacity
 of the selected Gaussians in the object / the opacity of all Gaussians in it (at least `query.min_opacity`
-opaque). `--shares` scores the extraction at several `--query.extract-share` values on the same blending
+opaque). `--masks` picks the 2D masks the extraction counts weight inside (`query.extract_masks`: `scene`, the
+relevancy above `query.extract_level` of its range over the training views; `threshold`, relevancy above
+the decoding's mask threshold); each rule is a column. `--shares` scores the extraction at several `--query.extract-share` values on the same blending
 weights (one set of renders per query); each row then has `extract@<share>` entries.
 
     .venv/bin/python benchmarks/extraction.py /tmp/b18/runs/tabletop_s0 [--decoding canonical/fixed scene/derived]
-        [--shares 0.5 0.6 0.7 0.8 0.9]
+        [--masks scene threshold] [--shares 0.5 0.6 0.7 0.8 0.9]
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def main() -> None:
     parser.add_argument("runs", type=Path, nargs="+")
     parser.add_argument("--decoding", nargs="*", default=list(DECODINGS), choices=list(DECODINGS))
     parser.add_argument("--tolerance", type=float, default=0.005)
+    parser.add_argument("--masks", nargs="*", default=["scene", "threshold"], choices=["scene", "threshold"])
     parser.add_argument("--shares", type=float, nargs="*", default=None,
                         help="extract-share values to score (default: each run's configured value)")
     args = parser.parse_args()
@@ -93,13 +96,13 @@ def main() -> None:
             for query in truths["centre"]:
                 start = time.perf_counter()
                 folded = field.folded([query])
-                inside_w, seen_w = mask_weights(field, folded, field.threshold)
-                inside_w = inside_w[0]
                 rules = {}
-                for share in args.shares or [cfg.query.extract_share]:
-                    share_cfg = dataclasses.replace(cfg_v, query=dataclasses.replace(cfg_v.query, extract_share=share))
-                    chosen = select_object(dataclasses.replace(field, cfg=share_cfg), inside_w, seen_w).selected
-                    rules[f"extract@{share:g}" if args.shares else "extract"] = chosen
+                for masks in args.masks:
+                    inside_w, seen_w = mask_weights(field, folded, None if masks == "scene" else field.threshold)
+                    for share in args.shares or [cfg.query.extract_share]:
+                        share_cfg = dataclasses.replace(cfg_v, query=dataclasses.replace(cfg_v.query, extract_share=share))
+                        chosen = select_object(dataclasses.replace(field, cfg=share_cfg), inside_w[0], seen_w).selected
+                        rules[f"extract/{masks}@{share:g}" if args.shares else f"extract/{masks}"] = chosen
                 seconds = time.perf_counter() - start
                 rules["threshold"] = segment(field.gaussian_relevancy(folded)[0], field.threshold).cpu().numpy() & opaque
                 row = {"run": run.name, "decoding": name, "query": query, "seconds": round(seconds, 2)}

@@ -324,6 +324,16 @@ class QueryConfig:
     object_views: int = 3
     """`sadgs query` also extracts each query's object in 3D (as `sadgs export` does) and renders it alone from
     this many of the query's views into `object.png`; 0 skips the extraction."""
+    extract_masks: Literal["scene", "threshold"] = "scene"
+    """The 2D masks whose blending weight the 3D extraction (`sadgs export`, `sadgs query`'s object) counts.
+    `scene`: a pixel of a training view belongs to the query's mask when its relevancy lies above
+    `extract_level` of the way from the query's lowest to its highest relevancy over all training views, so
+    every object the field ranks above the rest somewhere gets a mask, whatever range its scores span, and a view
+    without it stays empty. `threshold`: the masks of `sadgs query` (relevancy > `relevancy_threshold`)."""
+    extract_level: float = 0.7
+    """With `extract_masks scene`: the share of the query's relevancy range a pixel must pass. 0.7 is the
+    LERF-OVS protocol's mask rule (clip(2o − 1, 0, 1) > 0.4 on the min-max normalised map o, LangSplat's
+    `eval.sh`), applied over the training views together instead of one view at a time."""
     extract_share: float = 0.6
     """3D extraction (`sadgs export`, the viewer's export): a Gaussian belongs to the object when at least this
     share of its blending weight over the training views falls inside the query's 2D masks. Above a bare

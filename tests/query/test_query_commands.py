@@ -172,6 +172,42 @@ def test_query_named_views_and_export(run_dir: Path, tmp_path: Path, capsys) -> 
     assert len(load_ply(both)) == 40 and "wrote 40 of 45 Gaussians" in out  # the union of the two selections
 
 
+def test_export_finds_the_object_when_no_pixel_reaches_the_absolute_threshold(run_dir: Path, tmp_path: Path,
+                                                                            capsys) -> None:
+    """The scene-range masks (the default) need no absolute threshold: with one no pixel passes, the export
+    still writes the left cluster, while the threshold masks refuse in one line."""
+    out_ply = tmp_path / "apple.ply"
+    given = ("export", run_dir, "--queries", "red apple", "--out", out_ply, "--query.relevancy-threshold", "1.0",
+             "--query.extract-min-weight", "0.1")
+    code, out, err = _cli(capsys, *given)
+    assert code == 0, err
+    assert "relevancy above 0.7 of its range over the training views" in out and "wrote 20 of 45 Gaussians" in out
+    np.testing.assert_allclose(load_ply(out_ply).means.mean(0).numpy(), LEFT, atol=0.05)
+    out_ply.unlink()
+    code, out, err = _cli(capsys, *given, "--query.extract-masks", "threshold")
+    assert code != 0 and "no Gaussian puts 0.6" in err and not out_ply.exists()
+
+
+def test_scene_range_masks_are_the_same_whether_the_maps_are_kept_or_rendered_again(run_dir: Path) -> None:
+    from sadgs.config import RuntimeConfig
+    from sadgs.query.extract import mask_weights, relevancy_range
+    from sadgs.query.field import SemanticField
+    from sadgs.runtime import resolve_runtime
+
+    field = SemanticField.open(run_dir, RunFolder(run_dir).load_config(), resolve_runtime(RuntimeConfig(device="cpu", backend="torch")))
+    folded = field.folded(["red apple", "wooden chair"])
+    low, high, maps = relevancy_range(field, folded, field.cameras)
+    assert maps is not None and len(maps) == len(field.cameras)
+    assert torch.equal(low, torch.stack([m.amin(dim=(1, 2)) for m in maps]).amin(0))
+    assert torch.equal(high, torch.stack([m.amax(dim=(1, 2)) for m in maps]).amax(0)) and (high > low).all()
+    assert relevancy_range(field, folded, field.cameras, cache_bytes=0)[2] is None
+    kept = mask_weights(field, folded, None)
+    again = mask_weights(field, folded, None, cache_bytes=0)
+    for a, b in zip(kept, again):
+        np.testing.assert_array_equal(a, b)
+    assert kept[0][0, :20].sum() > 0 and kept[0][0, 20:40].sum() == 0  # the apple's masks: the left cluster only
+
+
 def test_export_keeps_the_connected_part_around_the_best_match() -> None:
     from sadgs.query.extract import connected_part
 
@@ -244,8 +280,16 @@ def test_several_queries_share_one_extraction_pass_with_the_numbers_of_each_alon
         (("query", "{run}", "--queries", "red apple", "--decoding.temperature", "0"), "--decoding.temperature 0.0: must be > 0"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--decoding.canonical-phrases"),
          "--decoding.canonical-phrases is empty"),
-        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.relevancy-threshold", "1.0"),
-         "no Gaussian puts 0.6 of its blending weight inside the masks of 'red apple' (relevancy > 1.000)"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.relevancy-threshold", "1.0",
+          "--query.extract-masks", "threshold"),
+         "no Gaussian puts 0.6 of its blending weight inside the masks of 'red apple' (relevancy > 1.000); lower "
+         "--query.relevancy-threshold or --query.extract-share"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-min-weight", "1e6"),
+         "(relevancy above 0.7 of its range over the training views); lower --query.extract-level"),
+        (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-level", "1"),
+         "--query.extract-level 1.0: must be in [0, 1)"),
+        (("query", "{run}", "--queries", "red apple", "--query.extract-level", "-0.5"),
+         "--query.extract-level -0.5: must be in [0, 1)"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-share", "0"),
          "--query.extract-share 0.0 must be in (0, 1]"),
         (("query", "{run}", "--queries", "red apple", "--decoding.relevancy", "scene"),

@@ -102,10 +102,11 @@ def test_export_writes_the_selection_into_run_exports(session, demo_run):
     assert path == demo_run / "exports" / f"red_mug_{threshold:.2f}.ply"
     exported = load_ply(path)
     assert 0 < count == len(exported) < int(session.visible.sum()) and exported.features is None
-    # the same Gaussians as `sadgs export` at that threshold
+    # the same Gaussians as `sadgs export` with the threshold masks at that threshold
     cli_out = demo_run / "exports" / "cli.ply"
     result = subprocess.run([str(Path(sys.executable).with_name("sadgs")), "export", str(demo_run), "--queries", QUERY,
-                             "--out", str(cli_out), "--query.relevancy-threshold", str(threshold)], capture_output=True, text=True)
+                             "--out", str(cli_out), "--query.relevancy-threshold", str(threshold),
+                             "--query.extract-masks", "threshold"], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     np.testing.assert_array_equal(load_ply(cli_out).means.numpy(), exported.means.numpy())
     session.set_threshold(1.0)

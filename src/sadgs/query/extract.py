@@ -8,6 +8,11 @@ a constant per-Gaussian value x_i = 1 and backpropagating the mask gives exactly
 ∂/∂x_i, so one render and one backward pass per view give both sums; the masks of several queries are channels
 of the same render, so a run's queries share one pass over the views.
 
+The masks (`query.extract_masks`): by default the query's relevancy above `extract_level` of its range over
+all training views (the LERF-OVS protocol's min-max rule, over the views together so that a view without the
+object stays empty); the two protocols never use an absolute threshold, and a field whose scores for an object
+never reach one would otherwise export nothing. The viewer passes its slider's absolute threshold instead.
+
 Selected: Gaussians at least `min_opacity` opaque, seen (total weight ≥ `extract_min_weight`), with at
 least `extract_share` of their weight inside the masks; of those, the connected part (two Gaussians touch
 when their centres are closer than `extract_neighbour_scale` × the sum of their largest standard
@@ -17,8 +22,9 @@ deviations) that holds the best match, the candidate with the most weight inside
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -26,6 +32,7 @@ import torch
 from sadgs.errors import SadgsError
 from sadgs.query.field import SemanticField
 from sadgs.query.relevancy import FoldedQuery, segment
+from sadgs.scene.types import Camera
 
 
 @dataclass
@@ -42,11 +49,37 @@ class Extraction:
     """Index of the best match (the component's seed); −1 when nothing passed."""
 
 
-def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float,
-                 progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+MAP_CACHE_BYTES = 512 << 20
+"""The relevancy maps of the training views are kept between the range pass and the weight pass while they
+fit in this; beyond it they are rendered again."""
+
+
+def relevancy_range(field: SemanticField, folded: FoldedQuery, cameras: Sequence[Camera], progress: bool = False,
+                    cache_bytes: int = MAP_CACHE_BYTES) -> tuple[torch.Tensor, torch.Tensor, Optional[list[torch.Tensor]]]:
+    """(lowest, highest) relevancy of each folded query over the views, (Q,) each, and the views' (Q, H, W)
+    maps when they fit in `cache_bytes` (else None)."""
+    from tqdm import tqdm
+
+    keep = sum(c.width * c.height for c in cameras) * folded.n_queries * 4 <= cache_bytes
+    maps: list[torch.Tensor] = []
+    low = torch.full((folded.n_queries,), math.inf)
+    high = torch.full((folded.n_queries,), -math.inf)
+    for camera in tqdm(cameras, desc=f"relevancy range of {folded.n_queries} queries", unit="view",
+                       disable=None if progress else True):
+        rel = field.relevancy_maps(camera, folded)
+        low = torch.minimum(low, rel.amin(dim=(1, 2)).float().cpu())
+        high = torch.maximum(high, rel.amax(dim=(1, 2)).float().cpu())
+        if keep:
+            maps.append(rel)
+    return low, high, maps if keep else None
+
+
+def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: Optional[float],
+                 progress: bool = False, cache_bytes: int = MAP_CACHE_BYTES) -> tuple[np.ndarray, np.ndarray]:
     """(inside, seen): per Gaussian, the blending weight it puts inside each folded query's mask, (Q, N), and
-    over the view, (N,), summed over the training views (all views when the scene has no split). One render of
-    Q + 1 channels and one backward pass per view, whatever the number of queries."""
+    over the view, (N,), summed over the training views (all views when the scene has no split). The masks are
+    relevancy > `threshold`, or with None the scene-range masks of the module docstring. One render of Q + 1
+    channels and one backward pass per view, whatever the number of queries."""
     from tqdm import tqdm
 
     from sadgs.render import render_gaussians
@@ -54,12 +87,20 @@ def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float,
     cameras = [c for c in field.cameras if c.split == "train"] or list(field.cameras)
     gaussians = field.gaussians
     n, queries = len(gaussians), folded.n_queries
+    if threshold is None:
+        low, high, maps = relevancy_range(field, folded, cameras, progress, cache_bytes)
+        cut = (low + field.cfg.query.extract_level * (high - low)).to(field.device)[:, None, None]
     inside = torch.zeros(queries, n, dtype=torch.float64)
     seen = torch.zeros(n, dtype=torch.float64)
     # disable=None: tqdm's rule, a bar on a terminal only (an export's one-line error stays one line in a log)
-    for camera in tqdm(cameras, desc=f"3D extraction of {folded.n_queries} queries", unit="view",
-                       disable=None if progress else True):
-        masks = segment(field.relevancy_maps(camera, folded), threshold).to(gaussians.means.dtype)  # (Q, H, W)
+    for index, camera in enumerate(tqdm(cameras, desc=f"3D extraction of {folded.n_queries} queries", unit="view",
+                                        disable=None if progress else True)):
+        if threshold is None:
+            rel = maps[index] if maps is not None else field.relevancy_maps(camera, folded)
+            masks = rel > cut  # equal lowest and highest: nothing passes
+        else:
+            masks = segment(field.relevancy_maps(camera, folded), threshold)
+        masks = masks.to(gaussians.means.dtype)  # (Q, H, W)
         ones = torch.ones(n, queries + 1, dtype=gaussians.means.dtype, device=gaussians.means.device, requires_grad=True)
         probe = dataclasses.replace(gaussians, features=ones)
         with torch.enable_grad():
@@ -70,6 +111,13 @@ def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: float,
         inside += grad[:, :queries].T
         seen += grad[:, queries]
     return inside.numpy(), seen.numpy()
+
+
+def mask_rule(field: SemanticField, threshold: Optional[float] = None) -> str:
+    """How `extract_objects(field, ..., threshold)` makes its masks, for messages and query.json."""
+    if threshold is None and field.cfg.query.extract_masks == "scene":
+        return f"relevancy above {field.cfg.query.extract_level:g} of its range over the training views"
+    return f"relevancy > {field.threshold if threshold is None else threshold:.3f}"
 
 
 def connected_part(points: np.ndarray, sigmas: np.ndarray, seed: int, scale: float) -> np.ndarray:
@@ -98,6 +146,10 @@ def check_extract_options(field: SemanticField) -> None:
     if not 0.0 < cfg.extract_share <= 1.0 or cfg.extract_min_weight < 0 or cfg.extract_neighbour_scale <= 0:
         raise SadgsError(f"--query.extract-share {cfg.extract_share} must be in (0, 1], --query.extract-min-weight "
                          f"{cfg.extract_min_weight} >= 0 and --query.extract-neighbour-scale {cfg.extract_neighbour_scale} > 0")
+    if cfg.extract_masks not in ("scene", "threshold"):
+        raise SadgsError(f"--query.extract-masks {cfg.extract_masks!r}: one of scene, threshold")
+    if not 0.0 <= cfg.extract_level < 1.0:
+        raise SadgsError(f"--query.extract-level {cfg.extract_level}: must be in [0, 1) (the LERF-OVS rule is 0.7)")
 
 
 def select_object(field: SemanticField, inside: np.ndarray, seen: np.ndarray) -> Extraction:
@@ -120,8 +172,11 @@ def select_object(field: SemanticField, inside: np.ndarray, seen: np.ndarray) ->
 
 def extract_objects(field: SemanticField, folded: FoldedQuery, threshold: Optional[float] = None,
                     progress: bool = False) -> list[Extraction]:
-    """Each folded query's object (see the module docstring), with the masks r > `threshold` (default: the
-    field's mask threshold; the viewer passes its slider's), from one pass over the training views."""
+    """Each folded query's object (see the module docstring), with the masks of `query.extract_masks`, or
+    r > `threshold` when one is given (the viewer's slider), from one pass over the training views (two with
+    the scene-range masks when their maps do not fit in memory)."""
     check_extract_options(field)  # before the renders
-    inside, seen = mask_weights(field, folded, field.threshold if threshold is None else threshold, progress)
+    if threshold is None and field.cfg.query.extract_masks == "threshold":
+        threshold = field.threshold
+    inside, seen = mask_weights(field, folded, threshold, progress)
     return [select_object(field, row, seen) for row in inside]

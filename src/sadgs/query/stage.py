@@ -13,7 +13,7 @@ from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError
 from sadgs.io import atomic_path, write_figure, write_json
 from sadgs.query.cameras import camera_with_long_side
-from sadgs.query.extract import extract_objects
+from sadgs.query.extract import check_extract_options, extract_objects, mask_rule
 from sadgs.query.field import SemanticField, check_query
 from sadgs.query.relevancy import localize, localize_3d, segment
 from sadgs.runtime import Runtime
@@ -150,6 +150,8 @@ def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: Pi
                          f"--query.object-views {cfg.query.object_views}: need an image size of at least 16 pixels, "
                          "at least one figure view and no negative number of object views")
     field = SemanticField.open(run_dir, cfg, runtime)
+    if cfg.query.object_views > 0:
+        check_extract_options(field)
     cameras = [camera_with_long_side(c, cfg.query.image_size) for c in field.select_views(views)]
     threshold = field.threshold
     rgb = {camera.name: field.render_rgb(camera) for camera in cameras}
@@ -199,7 +201,7 @@ def run_query(run_dir: Path, texts: Sequence[str], views: Sequence[str], cfg: Pi
         if extractions is not None:
             extraction = extractions[index]
             count = int(extraction.selected.sum())
-            summary["object"] = {"gaussians": count, "candidates": extraction.candidates,
+            summary["object"] = {"gaussians": count, "candidates": extraction.candidates, "masks": mask_rule(field),
                                  "figure": "object.png" if count else None}
             if count:
                 renders = render_alone(field, extraction.selected, cameras[: cfg.query.object_views])
@@ -228,18 +230,19 @@ def export_query(run_dir: Path, texts: Sequence[str], out: Path, cfg: PipelineCo
     if Path(out).suffix.lower() != ".ply":
         raise SadgsError(f"{out}: the export is a PLY file (give a path ending in .ply)")
     field = SemanticField.open(run_dir, cfg, runtime)
-    threshold = field.threshold
+    check_extract_options(field)
+    rule = mask_rule(field)
     selected = np.zeros(len(field.gaussians), dtype=bool)
     for text, extraction in zip(texts, extract_objects(field, field.folded(texts), progress=True)):
         print(f"{text!r}: {int(extraction.selected.sum())} Gaussians (the connected part of {extraction.candidates} "
-              f"with at least {cfg.query.extract_share:g} of their blending weight inside the masks r > {threshold:.3f})")
+              f"with at least {cfg.query.extract_share:g} of their blending weight inside the masks: {rule})")
         selected |= extraction.selected
     count = int(selected.sum())
     if count == 0:
+        lower = ("--query.extract-level" if cfg.query.extract_masks == "scene" else "--query.relevancy-threshold")
         raise SadgsError(
             f"no Gaussian puts {cfg.query.extract_share:g} of its blending weight inside the masks of "
-            f"{', '.join(map(repr, texts))} (relevancy > {threshold:.3f}); lower --query.relevancy-threshold or "
-            "rephrase the query"
+            f"{', '.join(map(repr, texts))} ({rule}); lower {lower} or --query.extract-share, or rephrase the query"
         )
     chosen = field.gaussians.subset(torch.from_numpy(selected).to(field.gaussians.means.device))
     save_ply(out, dataclasses.replace(chosen, features=None).to("cpu"))

@@ -255,7 +255,8 @@ class ViewerSession:
     # ---- export and 2D panel --------------------------------------------------------------------
     def export_selection(self) -> tuple[Path, int]:
         """Write the current query's object as a standard 3DGS PLY into RUN/exports/ (name from query and
-        threshold): the Gaussians `sadgs export` selects (`sadgs.query.extract`) with the slider's threshold."""
+        threshold): the Gaussians `sadgs export --query.extract-masks threshold` selects (`sadgs.query.extract`) at
+        the slider's threshold, so the export is what the slider shows."""
         from sadgs.gaussians.ply import save_ply
         from sadgs.query.extract import extract_objects
 
