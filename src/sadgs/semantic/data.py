@@ -52,6 +52,16 @@ def background_target(encoder, phrases: list[str]) -> np.ndarray:
     return unit_vector(encoder.encode(list(phrases)).mean(axis=0))
 
 
+def background_vector(data: SemanticData, reason: str) -> torch.Tensor:
+    """(D,) on `data.device`: `background_target` of the run's non-blank `semantic.background_phrases`. With
+    none left it is a SadgsError "semantic.background_phrases is empty" followed by `reason`, the caller's
+    word on why a phrase is needed."""
+    phrases = [p for p in data.scfg.background_phrases if p.strip()]
+    if not phrases:
+        raise SadgsError(f"semantic.background_phrases is empty{reason}")
+    return torch.from_numpy(background_target(data.text_encoder(), phrases)).to(data.device)
+
+
 class SemanticData:
     """A run's frozen geometry, anchors, training views and targets, loaded once on the run's device."""
 
@@ -140,11 +150,8 @@ class SemanticData:
         return encoder
 
     def _background_target(self) -> torch.Tensor:
-        phrases = [p for p in self.scfg.background_phrases if p.strip()]
-        if not phrases:
-            raise SadgsError("semantic.background_phrases is empty while semantic.background_weight > 0 "
-                             "(give a phrase, e.g. --semantic.background-phrases background, or set the weight to 0)")
-        return torch.from_numpy(background_target(self.text_encoder(), phrases)).to(self.device)
+        return background_vector(self, " while semantic.background_weight > 0 (give a phrase, "
+                                       "e.g. --semantic.background-phrases background, or set the weight to 0)")
 
     def render(self, view: TrainingView, features: torch.Tensor,
                background: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

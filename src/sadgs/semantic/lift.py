@@ -36,9 +36,9 @@ import numpy as np
 import torch
 
 from sadgs.config import SemanticConfig, to_dict
-from sadgs.errors import SadgsError, input_error
+from sadgs.errors import input_error
 from sadgs.io import atomic_path, read_json, write_json, write_text
-from sadgs.semantic.data import SemanticData, TrainingView, background_target
+from sadgs.semantic.data import SemanticData, TrainingView, background_vector
 from sadgs.semantic.gsfl import anchor_similarity, consistency_score, depth_edge, geometric_lambda, refine_labels
 from sadgs.semantic.head import AnchorMixture, save_head
 from sadgs.semantic.truth import TruthReport, count_truth
@@ -195,11 +195,8 @@ class LiftState:
 
 def lift_vectors(data: SemanticData) -> torch.Tensor:
     """(K + 1, D): the consensus anchors, then the background's vector (the normalised mean of the phrases)."""
-    phrases = [p for p in data.scfg.background_phrases if p.strip()]
-    if not phrases:
-        raise SadgsError("semantic.background_phrases is empty: the lifted field's background needs a text "
-                         "(e.g. --semantic.background-phrases background)")
-    background = torch.from_numpy(background_target(data.text_encoder(), phrases)).to(data.device)
+    background = background_vector(data, ": the lifted field's background needs a text "
+                                         "(e.g. --semantic.background-phrases background)")
     return torch.cat([data.initial_anchors, background[None]]).to(torch.float32)
 
 
