@@ -6,6 +6,7 @@ import signal
 from pathlib import Path
 
 import pytest
+import yaml
 
 # A shell that starts pytest in the background without job control (`cmd &` in a script, nohup) makes it
 # ignore SIGINT, and an ignored signal stays ignored in every process it starts: the Ctrl-C tests would then
@@ -36,3 +37,29 @@ def minilm_encoder():
     from sadgs.priors.text_encoders import get_text_encoder
 
     return get_text_encoder(TextEncoderConfig(name="minilm"), None)
+
+
+@pytest.fixture(scope="module")
+def toy_scene_reentry() -> bool:
+    """Whether `toy_scene`'s simulated tracker keeps the default spec's re-entry failure; a test module that
+    wants it off overrides this fixture."""
+    return True
+
+
+@pytest.fixture(scope="module")
+def toy_scene(tmp_path_factory, toy_scene_reentry) -> Path:
+    """A `sadgs synth` capture at 40×30, 10 views, 400 sparse points: images, sparse points, its own tracker
+    masks (object_mask/) and descriptions.json. One per test module."""
+    from sadgs.synthetic import DEFAULT_SPEC, generate_scene, load_spec
+
+    root = tmp_path_factory.mktemp("toy_scene")
+    spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
+    spec["image"].update(width=40, height=30, supersample=1)
+    spec["orbit"]["views"] = 10
+    spec["sparse"]["points"] = 400
+    if not toy_scene_reentry:
+        spec.setdefault("tracker", {}).setdefault("reentry", {})["enabled"] = False
+    spec_path = root / "toy.yaml"
+    spec_path.write_text(yaml.safe_dump(spec))
+    generate_scene(load_spec(spec_path), 0, root / "scene", spec_path=spec_path, overwrite=True, progress=False)
+    return root / "scene"

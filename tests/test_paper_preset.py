@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
 
 from sadgs.config import PAPER_TEXT_ENCODER
 
@@ -24,22 +23,6 @@ pytest.importorskip("open_clip")
 SADGS = Path(sys.executable).with_name("sadgs")
 CLIP_REPO = "models--laion--CLIP-ViT-B-16-laion2B-s34B-b88K"
 """Where the hub cache keeps open_clip's ViT-B-16/laion2b_s34b_b88k."""
-
-
-@pytest.fixture(scope="module")
-def toy_scene(tmp_path_factory) -> Path:
-    """A `sadgs synth` capture at 40×30, 10 views, with its own tracker masks and descriptions."""
-    from sadgs.synthetic import DEFAULT_SPEC, generate_scene, load_spec
-
-    root = tmp_path_factory.mktemp("paper_scene")
-    spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
-    spec["image"].update(width=40, height=30, supersample=1)
-    spec["orbit"]["views"] = 10
-    spec["sparse"]["points"] = 400
-    spec_path = root / "toy.yaml"
-    spec_path.write_text(yaml.safe_dump(spec))
-    generate_scene(load_spec(spec_path), 0, root / "scene", spec_path=spec_path, overwrite=True, progress=False)
-    return root / "scene"
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
 
 sys.path.insert(0, str(Path(__file__).parent / "evaluation"))
 from pipeline_eval_run import make_semantic_run, write_labels, write_scene  # noqa: E402
@@ -43,20 +42,9 @@ def tiny_config() -> PipelineConfig:
 
 
 @pytest.fixture(scope="module")
-def toy_scene(tmp_path_factory) -> Path:
-    """A `sadgs synth` scene at 40×30, 10 views: images, sparse points, object_mask/ and descriptions.json."""
-    from sadgs.synthetic import DEFAULT_SPEC, generate_scene, load_spec
-
-    root = tmp_path_factory.mktemp("toy_scene")
-    spec = yaml.safe_load(Path(DEFAULT_SPEC).read_text())
-    spec["image"].update(width=40, height=30, supersample=1)
-    spec["orbit"]["views"] = 10
-    spec["sparse"]["points"] = 400
-    spec.setdefault("tracker", {}).setdefault("reentry", {})["enabled"] = False
-    spec_path = root / "toy.yaml"
-    spec_path.write_text(yaml.safe_dump(spec))
-    generate_scene(load_spec(spec_path), 0, root / "scene", spec_path=spec_path, overwrite=True, progress=False)
-    return root / "scene"
+def toy_scene_reentry() -> bool:
+    """`toy_scene` (tests/conftest.py) without the tracker's re-entry failure."""
+    return False
 
 
 @pytest.fixture(scope="module")
