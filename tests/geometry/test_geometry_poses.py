@@ -140,34 +140,21 @@ def test_pose_errors_are_zero_up_to_a_similarity_and_measure_what_is_left():
 
 
 # ---- bad input, through the installed command ------------------------------------------------------------
-def test_too_few_images(tmp_path):
+@pytest.mark.parametrize(("sizes", "name", "seed", "fragments"), [
+    ([(64, 48)] * 2, "{i}.png", 0, ("{photos}", "2 images", "at least 3")),
+    ([(64, 48), (64, 48), (48, 64)], "{i}.png", 0,
+     ("{photos}/2.png", "is 48x64 but 0.png is 64x48", "--poses.no-single-camera")),
+    ([(320, 240)] * 4, "{i:02d}.png", 10, ("{photos}", "0 registered", "do not overlap")),
+], ids=["too_few_images", "mixed_image_sizes", "images_that_do_not_overlap"])
+def test_a_bad_folder_of_photos(tmp_path, sizes, name, seed, fragments):
+    """Noise photos of `sizes` (photo i named `name`, drawn with seed `seed` + i): one error line holding every
+    fragment ({photos}: the folder's path), nothing written."""
     photos = tmp_path / "photos"
     photos.mkdir()
-    for i in range(2):
-        noise_image(photos / f"{i}.png", (64, 48), i)
+    for i, size in enumerate(sizes):
+        noise_image(photos / name.format(i=i), size, seed + i)
     out = tmp_path / "data"
-    one_line_error(sadgs("poses", photos, "--out", out), str(photos), "2 images", "at least 3")
-    nothing_written(out)
-
-
-def test_mixed_image_sizes(tmp_path):
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    for i, size in enumerate([(64, 48), (64, 48), (48, 64)]):
-        noise_image(photos / f"{i}.png", size, i)
-    out = tmp_path / "data"
-    one_line_error(sadgs("poses", photos, "--out", out), str(photos / "2.png"), "is 48x64 but 0.png is 64x48",
-                   "--poses.no-single-camera")
-    nothing_written(out)
-
-
-def test_images_that_do_not_overlap(tmp_path):
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    for i in range(4):
-        noise_image(photos / f"{i:02d}.png", (320, 240), 10 + i)
-    out = tmp_path / "data"
-    one_line_error(sadgs("poses", photos, "--out", out), str(photos), "0 registered", "do not overlap")
+    one_line_error(sadgs("poses", photos, "--out", out), *(f.format(photos=photos) for f in fragments))
     nothing_written(out)
 
 
