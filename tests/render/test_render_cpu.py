@@ -156,7 +156,7 @@ def test_host_tuned_build_falls_back_to_portable_flags(monkeypatch):
     assert tried == [cpu_backend.HOST_CFLAGS, cpu_backend.PORTABLE_CFLAGS]
 
 
-def test_builds_are_cached_per_cpu_and_per_torch_install(monkeypatch):
+def test_builds_are_cached_per_cpu_per_torch_install_and_per_checkout(monkeypatch):
     from sadgs.render import cpu_backend
 
     here = cpu_backend.build_directory(cpu_backend.HOST_CFLAGS)
@@ -166,3 +166,8 @@ def test_builds_are_cached_per_cpu_and_per_torch_install(monkeypatch):
     assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) == portable
     monkeypatch.setattr(cpu_backend, "torch_install", lambda: "/another/venv/site-packages/torch")
     assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) != portable
+    monkeypatch.undo()
+    assert cpu_backend.source_directory() == str(cpu_backend.SOURCE.resolve().parent)
+    monkeypatch.setattr(cpu_backend, "source_directory", lambda: "/another/checkout/src/sadgs/render/csrc")
+    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) != portable
+    assert cpu_backend.build_directory(cpu_backend.HOST_CFLAGS) != here

@@ -4,8 +4,9 @@ The extension does the EWA projection (forward and hand-written backward, parall
 binning, per-tile depth sort, blending and its hand-written backward (in a fixed summation order under
 `sadgs.render.set_deterministic(True)`); SH evaluation stays in PyTorch. The build
 goes to `$SADGS_CACHE/extensions` (default `~/.cache/sadgs/extensions`), in a folder named after the torch version and a hash of the source, so a changed
-kernel or torch rebuilds. Without a working compiler, `available()` is False after one warning and
-`rasterize` falls back to the `torch` backend.
+kernel or torch rebuilds; the hash also covers the source's folder, so each checkout keeps its own build.
+Without a working compiler, `available()` is False after one warning and `rasterize` falls back to the `torch`
+backend.
 """
 
 from __future__ import annotations
@@ -61,9 +62,16 @@ def torch_install() -> str:
     return str(Path(torch.__file__).resolve().parent)
 
 
+def source_directory() -> str:
+    """Where this checkout's kernel source lives: the build commands name it by path too, so two checkouts (a
+    worktree beside its main clone) sharing one folder would likewise rebuild it for each other in turn."""
+    return str(SOURCE.resolve().parent)
+
+
 def build_directory(cflags: list[str] = HOST_CFLAGS) -> Path:
     host = host_signature() if "-march=native" in cflags else ""
-    key = SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode() + torch_install().encode()
+    key = (SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode() + torch_install().encode()
+           + source_directory().encode())
     digest = hashlib.sha256(key).hexdigest()[:12]
     return cache_root() / f"rasterize_cpu-torch{torch.__version__.replace('+', '_')}-{digest}"
 
