@@ -15,7 +15,7 @@ that each expensive thing is made once:
 Every cell is scored with LERF-OVS on the held-out views; GSFL's fixed / broken pixels come from the semantic
 stage's ground-truth pass (GSFL variants only). Rerunning resumes: complete cells are not retrained.
 
-Each run folder is a task of `sadgs batch`'s runner (`pipeline.batch.run_tasks`), in three phases: the seeds'
+Each run folder is a task of `sadgs batch`'s runner (`pipeline.runner.run_tasks`), in three phases: the seeds'
 scenes and geometry, the failure scenes and their priors, the cells; `--ray` spreads each phase over Ray tasks.
 What a task printed goes to `<its folder>.log` beside it (e.g. DIR/seed_0.log, .../variants/sad_only.log).
 """
@@ -281,7 +281,8 @@ def run_bench(
 
     from sadgs.errors import SadgsError
     from sadgs.io import write_json, write_text
-    from sadgs.pipeline.batch import Executors, Task, check_parallel_options, run_tasks
+    from sadgs.pipeline.runner import Executors, check_parallel_options, run_tasks
+    from sadgs.pipeline.tasks import Task
     from sadgs.pipeline.demo import demo_config, ensure_scene, scene_paths
     from sadgs.synthetic import load_spec
 

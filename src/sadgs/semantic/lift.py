@@ -42,7 +42,7 @@ from sadgs.semantic.data import SemanticData, TrainingView, background_vector
 from sadgs.semantic.gsfl import anchor_similarity, consistency_score, depth_edge, geometric_lambda, refine_labels
 from sadgs.semantic.head import AnchorMixture, save_head
 from sadgs.semantic.truth import TruthReport, count_truth
-from sadgs.semantic.trainer import CHECKPOINT_VERSION
+from sadgs.semantic.state import CHECKPOINT_VERSION
 from sadgs.training import StepHook, run_training
 
 LIFT_FORMAT = "sadgs-lift/1"

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -13,14 +13,12 @@ import torch
 from sadgs.io import write_json, write_text
 from sadgs.semantic.data import SemanticData
 from sadgs.semantic.gsfl import DIAGNOSTIC_COLUMNS, GeoSemanticFeedback
+from sadgs.semantic.state import TrainingState
 from sadgs.semantic.truth import TruthReport, count_truth
-
-if TYPE_CHECKING:
-    from sadgs.semantic.trainer import TrainingState
 
 
 @torch.no_grad()
-def final_truth_pass(data: SemanticData, state: "TrainingState", feedback: GeoSemanticFeedback) -> TruthReport | None:
+def final_truth_pass(data: SemanticData, state: TrainingState, feedback: GeoSemanticFeedback) -> TruthReport | None:
     """GSFL's refinement of every training view with the final field, anchors and τ_conf, against ground truth."""
     last = state.scfg.iterations - 1
     if data.instance_of_label is None or not feedback.schedule.active(last):
@@ -35,7 +33,7 @@ def final_truth_pass(data: SemanticData, state: "TrainingState", feedback: GeoSe
     return report
 
 
-def write_outputs(data: SemanticData, state: "TrainingState", out_dir: Path) -> dict[str, Any]:
+def write_outputs(data: SemanticData, state: TrainingState, out_dir: Path) -> dict[str, Any]:
     """Write every output of a finished training into `out_dir`; returns metrics.json's content plus `outputs`."""
     from sadgs.gaussians.ply import save_ply
     from sadgs.semantic.head import save_head

@@ -16,7 +16,8 @@ from sadgs.runs import RunFolder
 from sadgs.runtime import Runtime, start_runtime
 from sadgs.semantic.data import SemanticData
 from sadgs.semantic.lift import lift
-from sadgs.semantic.trainer import SemanticTrainer, read_checkpoint
+from sadgs.semantic.state import read_checkpoint
+from sadgs.semantic.trainer import SemanticTrainer
 
 
 def run_semantic(

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Optional, Protocol
 
 import numpy as np
 
@@ -25,8 +25,12 @@ from sadgs.io import read_json
 from sadgs.priors.formats import read_track_mask
 from sadgs.scene.types import Camera
 
-if TYPE_CHECKING:
-    from sadgs.semantic.gsfl import Refinement
+class GateTests(Protocol):
+    """Which of Algorithm 1's tests each pixel passed (`gsfl.Refinement` is one): (P,) bool tensors."""
+
+    candidates: Any
+    acceptance: Any
+    clear_margin: Any
 
 
 def read_track_instances(path: Path) -> dict[int, int]:
@@ -108,10 +112,10 @@ def count_truth(
     refined: np.ndarray,
     true_ids: np.ndarray,
     instance_of_label: np.ndarray,
-    refinement: "Refinement | None" = None,
+    refinement: Optional[GateTests] = None,
 ) -> TruthCounts:
     """Counts over P foreground pixels: tracker/refined labels are anchor indices, true_ids instances;
-    with the `Refinement`, also which gate test stopped the wrong pixels."""
+    with the refinement's gate tests, also which gate test stopped the wrong pixels."""
     tracker_instance = instance_of_label[tracker]
     refined_instance = instance_of_label[refined]
     right = tracker_instance == true_ids

@@ -19,7 +19,7 @@ import sys
 from typing import Any
 
 from sadgs.errors import SadgsError, first_line
-from sadgs.pipeline.batch import Job, Task, run_task
+from sadgs.pipeline.tasks import Job, Task, run_task
 
 
 CONNECT_TIMEOUT_S = 10.0
