@@ -12,20 +12,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent / "evaluation"))
-from pipeline_eval_run import make_semantic_run, write_labels, write_scene  # noqa: E402
+from helpers.pipeline_eval_run import make_semantic_run, write_labels, write_scene
 
-from sadgs.config import EvaluationConfig, PipelineConfig, RuntimeConfig, demo_preset  # noqa: E402
-from sadgs.errors import SadgsError  # noqa: E402
-from sadgs.pipeline.run import check_free_disk, run_pipeline  # noqa: E402
-from sadgs.runs import RUN_FORMAT, RunFolder  # noqa: E402
-from sadgs.runtime import start_runtime  # noqa: E402
+from sadgs.config import EvaluationConfig, PipelineConfig, RuntimeConfig, demo_preset
+from sadgs.errors import SadgsError
+from sadgs.pipeline.run import check_free_disk, run_pipeline
+from sadgs.runs import RUN_FORMAT, RunFolder
+from sadgs.runtime import start_runtime
 
 ITERATIONS = 10
 STAGES = ["geometry", "priors", "semantic"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pipeline_eval_run import CAMERA_X, make_semantic_run, write_labels
+from helpers.pipeline_eval_run import CAMERA_X, make_semantic_run, write_labels
 
 import dataclasses
 

@@ -4,18 +4,16 @@ scene is failed with its message and the others stay runnable; flags that cannot
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
-sys.path.insert(0, str(Path(__file__).parent))
-from batch_scenes import tiny_scene, write_tiny_spec  # noqa: E402
+from helpers.batch_scenes import tiny_scene, write_tiny_spec
 
-from sadgs.cli import main  # noqa: E402
-from sadgs.errors import SadgsError  # noqa: E402
-from sadgs.pipeline.batch_manifest import load_manifest  # noqa: E402
+from sadgs.cli import main
+from sadgs.errors import SadgsError
+from sadgs.pipeline.batch_manifest import load_manifest
 
 
 @pytest.fixture(scope="module")

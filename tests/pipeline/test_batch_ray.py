@@ -20,8 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-sys.path.insert(0, str(Path(__file__).parent))
-from batch_scenes import TINY_ITERATIONS, tiny_scene, write_tiny_spec  # noqa: E402
+from helpers.batch_scenes import TINY_ITERATIONS, tiny_scene, write_tiny_spec
 
 pytest.importorskip("ray")
 

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from batch_scenes import write_tiny_spec  # noqa: E402
+from helpers.batch_scenes import write_tiny_spec
 
 pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
 

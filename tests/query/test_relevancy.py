@@ -60,15 +60,15 @@ def test_fast_path_equals_full_path(head_and_text, temperature: float) -> None:
         torch.testing.assert_close(several[k], relevancy_full(head, features, queries[k], canonical, temperature), atol=2e-5, rtol=1e-4)
 
 
-def test_fast_path_chunks_and_dimension_check(head_and_text, monkeypatch) -> None:
-    import sadgs.query.relevancy as module
-
+def test_fast_path_chunks_and_dimension_check(head_and_text) -> None:
     head, queries, canonical = head_and_text
     features = torch.randn(1000, 16)
     whole = FoldedQuery(head, queries[1], canonical, 0.1)(features)
-    monkeypatch.setattr(module, "CHUNK", 97)
-    torch.testing.assert_close(FoldedQuery(head, queries[1], canonical, 0.1)(features), whole)
-    torch.testing.assert_close(relevancy_full(head, features, queries[1], canonical, 0.1), whole, atol=2e-5, rtol=1e-4)
+    chunked = FoldedQuery(head, queries[1], canonical, 0.1, chunk=97)
+    torch.testing.assert_close(chunked(features), whole)
+    known = chunked.query_independent(features)
+    torch.testing.assert_close(chunked.decode_with(features, known)[0], whole, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(relevancy_full(head, features, queries[1], canonical, 0.1, chunk=97), whole, atol=2e-5, rtol=1e-4)
     with pytest.raises(ValueError, match="384-d but the head projects to 512-d"):
         FoldedQuery(head, np.ones(384, np.float32), canonical, 0.1)
 

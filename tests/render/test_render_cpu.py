@@ -140,7 +140,7 @@ def test_missing_compiler_falls_back_to_torch_with_a_warning(tmp_path: Path):
     assert "compiling the native CPU rasterizer" in done.stderr
 
 
-def test_host_tuned_build_falls_back_to_portable_flags(monkeypatch):
+def test_host_tuned_build_falls_back_to_portable_flags():
     from sadgs.render import cpu_backend
 
     tried = []
@@ -151,23 +151,20 @@ def test_host_tuned_build_falls_back_to_portable_flags(monkeypatch):
             raise RuntimeError("error: unsupported option '-march=native'")
         return "portable module"
 
-    monkeypatch.setattr(cpu_backend, "_build", build)
-    assert cpu_backend._extension.__wrapped__() == "portable module"
+    assert cpu_backend.build_with_fallback(build) == "portable module"
     assert tried == [cpu_backend.HOST_CFLAGS, cpu_backend.PORTABLE_CFLAGS]
 
 
-def test_builds_are_cached_per_cpu_per_torch_install_and_per_checkout(monkeypatch):
+def test_builds_are_cached_per_cpu_per_torch_install_and_per_checkout():
     from sadgs.render import cpu_backend
 
-    here = cpu_backend.build_directory(cpu_backend.HOST_CFLAGS)
-    portable = cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS)
-    monkeypatch.setattr(cpu_backend, "host_signature", lambda: "another cpu")
-    assert cpu_backend.build_directory(cpu_backend.HOST_CFLAGS) != here
-    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) == portable
-    monkeypatch.setattr(cpu_backend, "torch_install", lambda: "/another/venv/site-packages/torch")
-    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) != portable
-    monkeypatch.undo()
+    host, portable_flags = cpu_backend.HOST_CFLAGS, cpu_backend.PORTABLE_CFLAGS
+    here, portable = cpu_backend.build_directory(host), cpu_backend.build_directory(portable_flags)
+    assert here == cpu_backend.build_directory(host, host=cpu_backend.host_signature(), torch_dir=cpu_backend.torch_install(),
+                                               source_dir=cpu_backend.source_directory())
+    assert cpu_backend.build_directory(host, host="another cpu") != here
+    assert cpu_backend.build_directory(portable_flags, host="another cpu") == portable  # portable: any CPU
+    assert cpu_backend.build_directory(portable_flags, torch_dir="/another/venv/site-packages/torch") != portable
     assert cpu_backend.source_directory() == str(cpu_backend.SOURCE.resolve().parent)
-    monkeypatch.setattr(cpu_backend, "source_directory", lambda: "/another/checkout/src/sadgs/render/csrc")
-    assert cpu_backend.build_directory(cpu_backend.PORTABLE_CFLAGS) != portable
-    assert cpu_backend.build_directory(cpu_backend.HOST_CFLAGS) != here
+    for flags, built in ((portable_flags, portable), (host, here)):
+        assert cpu_backend.build_directory(flags, source_dir="/another/checkout/src/sadgs/render/csrc") != built

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from semantic_tiny_run import make_tiny_run
+from helpers.semantic_tiny_run import make_tiny_run
 
 from sadgs.config import TextEncoderConfig
 

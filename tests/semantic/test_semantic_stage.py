@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from semantic_tiny_run import H, W, make_tiny_run
+from helpers.semantic_tiny_run import H, W, make_tiny_run
 
 from sadgs.config import RuntimeConfig, demo_preset
 from sadgs.errors import SadgsError

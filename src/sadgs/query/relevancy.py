@@ -110,13 +110,14 @@ def relevancy(features: ArrayLike, query: ArrayLike, canonical: ArrayLike, tempe
 
 
 @torch.no_grad()
-def relevancy_full(head: Head, features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float) -> torch.Tensor:
-    """Reference path: φ(F) to D dims, then `relevancy`. Features (..., d) → (...), decoded in chunks."""
+def relevancy_full(head: Head, features: ArrayLike, query: ArrayLike, canonical: ArrayLike, temperature: float,
+                   chunk: int = CHUNK) -> torch.Tensor:
+    """Reference path: φ(F) to D dims, then `relevancy`. Features (..., d) → (...), decoded `chunk` rows at a time."""
     param = next(head.parameters())
     f = _as_tensor(features, param)
     flat = f.reshape(-1, f.shape[-1])
     q, c = _as_tensor(query, param), _as_tensor(canonical, param)
-    out = torch.cat([relevancy(head(flat[i : i + CHUNK]), q, c, temperature) for i in range(0, len(flat), CHUNK)])
+    out = torch.cat([relevancy(head(flat[i : i + chunk]), q, c, temperature) for i in range(0, len(flat), chunk)])
     return out.reshape(f.shape[:-1])
 
 
@@ -144,8 +145,9 @@ class FoldedQuery:
     """
 
     def __init__(self, head: Head, queries: ArrayLike, canonical: ArrayLike, temperature: float,
-                 anchors: Optional[ArrayLike] = None, named: Optional[ArrayLike] = None) -> None:
+                 anchors: Optional[ArrayLike] = None, named: Optional[ArrayLike] = None, chunk: int = CHUNK) -> None:
         param = next(head.parameters())
+        self.chunk = chunk
         q = _as_tensor(queries, param)
         self.single = q.ndim == 1
         q = q.reshape(-1, q.shape[-1])
@@ -189,8 +191,8 @@ class FoldedQuery:
         quadratic form, most of the work) and the canonical phrases' dots. Many queries over the same
         Gaussians (the viewer) then cost one hidden layer and one dot each."""
         inverse_norms, canonical = [], []
-        for i in range(0, len(features), CHUNK):
-            h = self.head.hidden(features[i : i + CHUNK])
+        for i in range(0, len(features), self.chunk):
+            h = self.head.hidden(features[i : i + self.chunk])
             inverse_norms.append(self._inverse_norm(h))
             canonical.append(torch.addmm(self.offsets[self.n_queries :], h, self.folded[:, self.n_queries :]))
         return QueryIndependent(torch.cat(inverse_norms), torch.cat(canonical), self.canonical)
@@ -199,18 +201,18 @@ class FoldedQuery:
     def decode_with(self, features: torch.Tensor, known: "QueryIndependent") -> torch.Tensor:
         """(Q, n) relevancy of the same features as `query_independent` saw, with its canonical phrases."""
         out = []
-        for i in range(0, len(features), CHUNK):
-            h = self.head.hidden(features[i : i + CHUNK])
+        for i in range(0, len(features), self.chunk):
+            h = self.head.hidden(features[i : i + self.chunk])
             q_dots = torch.addmm(self.offsets[: self.n_queries], h, self.folded[:, : self.n_queries])
-            scale = known.inverse_norm[i : i + CHUNK] / self.temperature
-            out.append(_scene_margin_relevancy(q_dots, known.canonical_dots[i : i + CHUNK], self.n_canonical, self.named, scale))
+            scale = known.inverse_norm[i : i + self.chunk] / self.temperature
+            out.append(_scene_margin_relevancy(q_dots, known.canonical_dots[i : i + self.chunk], self.n_canonical, self.named, scale))
         return torch.cat(out, dim=1)
 
     def __call__(self, features: ArrayLike) -> torch.Tensor:
         param = self.folded
         f = _as_tensor(features, param)
         flat = f.reshape(-1, f.shape[-1])
-        out = torch.cat([self._decode(flat[i : i + CHUNK]) for i in range(0, len(flat), CHUNK)], dim=1)
+        out = torch.cat([self._decode(flat[i : i + self.chunk]) for i in range(0, len(flat), self.chunk)], dim=1)
         out = out.reshape(self.n_queries, *f.shape[:-1])
         return out[0] if self.single else out
 

@@ -19,7 +19,7 @@ import sys
 import warnings
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import torch
 
@@ -68,10 +68,14 @@ def source_directory() -> str:
     return str(SOURCE.resolve().parent)
 
 
-def build_directory(cflags: list[str] = HOST_CFLAGS) -> Path:
-    host = host_signature() if "-march=native" in cflags else ""
-    key = (SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode() + torch_install().encode()
-           + source_directory().encode())
+def build_directory(cflags: list[str] = HOST_CFLAGS, *, host: Optional[str] = None, torch_dir: Optional[str] = None,
+                    source_dir: Optional[str] = None) -> Path:
+    """The cache folder of a build with `cflags` of this source on this host and torch install (each None:
+    this machine's, `host_signature`, `torch_install`, `source_directory`)."""
+    host = (host_signature() if host is None else host) if "-march=native" in cflags else ""
+    torch_dir = torch_install() if torch_dir is None else torch_dir
+    source_dir = source_directory() if source_dir is None else source_dir
+    key = SOURCE.read_bytes() + " ".join(cflags).encode() + host.encode() + torch_dir.encode() + source_dir.encode()
     digest = hashlib.sha256(key).hexdigest()[:12]
     return cache_root() / f"rasterize_cpu-torch{torch.__version__.replace('+', '_')}-{digest}"
 
@@ -93,13 +97,18 @@ def _build(cflags: list[str]) -> ModuleType:
     )
 
 
+def build_with_fallback(build: Callable[[list[str]], ModuleType]) -> ModuleType:
+    """`build` with the host-tuned flags, else (a compiler without -march=native: some clang builds) the portable ones."""
+    try:
+        return build(HOST_CFLAGS)
+    except Exception:
+        return build(PORTABLE_CFLAGS)
+
+
 @functools.lru_cache(maxsize=1)
 def _extension() -> Optional[ModuleType]:
     try:
-        try:
-            return _build(HOST_CFLAGS)
-        except Exception:  # a compiler without -march=native (some clang builds): the portable flags
-            return _build(PORTABLE_CFLAGS)
+        return build_with_fallback(_build)
     except Exception as exc:  # no compiler, no ninja, a read-only cache...: the torch backend still works
         lines = str(exc).strip().splitlines() or [type(exc).__name__]
         reason = next((line.strip() for line in lines if "error" in line.lower()), lines[0])[:300]
