@@ -1,7 +1,7 @@
 """Query-time relevancy modes on the synthetic specs: canonical vs scene-aware × fixed vs derived calibration.
 
 `train ROOT`: one `sadgs demo` run per (spec, seed) into ROOT/<spec>_s<seed> with `--runtime.threads 1`,
-in the order the README's table needs them first (the default spec's seeds, then one seed per new spec,
+in the order docs/results/query-modes.md's table needs them first (the default spec's seeds, then one seed per new spec,
 then the rest); rerunning resumes (complete runs and stages are skipped). `--code DIR` trains with the
 sadgs package under DIR/src (e.g. `git archive HEAD src | tar -x -C DIR`), so that edits in a shared
 working tree do not reach a training that lasts hours. `score ROOT`: every complete run

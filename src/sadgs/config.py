@@ -294,13 +294,13 @@ class DecodingConfig:
 
     temperature: Optional[float] = 0.1
     """T in softmax(φ·e/T); 0.1 equals LangSplat's scale of 10 for unit vectors. None: derived from the run's
-    anchors and descriptions (see the README's "Calibration"); a number overrides that."""
+    anchors and descriptions (docs/queries.md, "Calibration derived from the run"); a number overrides that."""
     canonical_phrases: Tuple[str, ...] = ("object", "things", "stuff", "texture")
     """The phrases a query is compared against: r = min over them of the pairwise softmax."""
     relevancy: Literal["canonical", "scene"] = "canonical"
     """`canonical`: the query against the canonical phrases only (LangSplat's rule, the published protocols');
     `scene`: a pixel must also look more like an anchor the query names than like the anchors it matches
-    clearly worse than its best one (the README's "Scene-aware relevancy")."""
+    clearly worse than its best one (docs/queries.md, "Scene-aware relevancy")."""
     negative_margin: float = 0.2
     """Scene-aware mode: an anchor is a negative when the query's cosine to it is below its best anchor's by
     more than this many standard deviations of the cosines between the run's distinct anchors."""
@@ -312,7 +312,7 @@ class QueryConfig:
 
     relevancy_threshold: Optional[float] = 0.5
     """A pixel belongs to the query's mask (which the 3D extraction also uses) when its relevancy exceeds this.
-    None: derived from the run's anchors and descriptions with the temperature (the README's "Calibration")."""
+    None: derived from the run's anchors and descriptions with the temperature (docs/queries.md, "Calibration derived from the run")."""
     min_opacity: float = 0.05
     """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
     any render, so their features get almost no gradient and carry no evidence."""
@@ -338,7 +338,7 @@ class QueryConfig:
     """3D extraction (`sadgs export`, the viewer's export): a Gaussian belongs to the object when at least this
     share of its blending weight over the training views falls inside the query's 2D masks. Above a bare
     majority, so the support's Gaussians at an object's foot, which the masks' soft edge takes in some views,
-    stay out (chosen on development runs: README, 3D extraction)."""
+    stay out (chosen on development runs: docs/defaults.md)."""
     extract_min_weight: float = 1.0
     """3D extraction drops Gaussians whose blending weight summed over the training views is below this (one
     fully covered pixel): never seen, their features are unconstrained."""
@@ -354,7 +354,7 @@ class EvaluationConfig:
     labels: Optional[Path] = None
     """LERF-OVS label folder (frame_*.json) or 3D-OVS scene folder; none = the run is not evaluated."""
     protocol: ProtocolName = "lerf-ovs"
-    """The published protocol to score with (see the README's "Evaluation protocols")."""
+    """The published protocol to score with (see docs/evaluation.md)."""
     frames: FrameSelection = "all"
     """Which labelled frames to score: all, or only those whose camera is a train or test view."""
 

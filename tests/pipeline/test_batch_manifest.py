@@ -131,11 +131,11 @@ def test_a_run_folder_is_not_a_batch_folder(scene, tmp_path, capsys):
     assert code == 2 and "is a run folder, not a batch folder (pass another --out)" in err
 
 
-def test_the_readme_lerf_ovs_manifest_is_valid_but_for_its_placeholder_paths(tmp_path):
+def test_the_documented_lerf_ovs_manifest_is_valid_but_for_its_placeholder_paths(tmp_path):
     import re
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text().split("## Many scenes", 1)[1]
-    block = next(b for b in re.findall(r"```yaml\n(.*?)```", readme, re.S) if "lerf_ovs" in b)
+    page = (Path(__file__).resolve().parents[2] / "docs" / "batch.md").read_text()
+    block = next(b for b in re.findall(r"```yaml\n(.*?)```", page, re.S) if "lerf_ovs" in b)
     manifest = load_manifest(manifest_file(tmp_path, block))
     assert [s.name for s in manifest.scenes] == ["figurines", "ramen", "teatime", "waldo_kitchen"]
     for entry in manifest.scenes:

@@ -19,7 +19,7 @@ class EvalMapsCommand:
     maps are per-class scores that are argmax-ed over the sorted classes."""
 
     protocol: ProtocolName
-    """The published protocol to score with (see the README's "Evaluation protocols")."""
+    """The published protocol to score with (see docs/evaluation.md)."""
     maps: Path
     """Folder of <frame stem>/<category>.npy relevancy maps (frame stem = frame_00006 or the 3D-OVS folder, 03)."""
     labels: Path

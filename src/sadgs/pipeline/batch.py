@@ -80,7 +80,7 @@ class BatchCommand:
     scene failed."""
 
     manifest: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MANIFEST")]
-    """The batch manifest (YAML; see the README's "Many scenes: sadgs batch")."""
+    """The batch manifest (YAML; see docs/batch.md)."""
     out: Path
     """Batch folder: one run folder per scene, their logs, the summary."""
     ray: Annotated[Optional[str], tyro.conf.arg(metavar="local|auto|ADDRESS")] = None
