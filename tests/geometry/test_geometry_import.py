@@ -21,7 +21,7 @@ from sadgs.errors import SadgsError
 from sadgs.gaussians.model import Gaussians
 from sadgs.gaussians.ply import load_ply
 from sadgs.geometry.import_ply import Alignment, measure_alignment
-from sadgs.geometry.init import initial_gaussians
+from sadgs.geometry.init import gaussians_from_points
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.geometry.stage import run_geometry
 from sadgs.render import render_gaussians
@@ -218,7 +218,9 @@ def test_without_sparse_points_the_photos_decide(trained, tiny_scene, tmp_path):
 
 def _point_splat(scene_path: Path, data: DataConfig) -> Gaussians:
     """One opaque Gaussian per sparse point, coloured by it, sized by its 3 nearest neighbours (3DGS's init)."""
-    return initial_gaussians(load_scene(scene_path, data), 0, 0.9, 3, 0, 0)
+    scene = load_scene(scene_path, data)
+    colors = np.full_like(scene.points, 0.5) if scene.point_colors is None else np.asarray(scene.point_colors) / 255.0
+    return gaussians_from_points(scene.points, colors, 0, 0.9, 3)
 
 
 @pytest.mark.parametrize("capture, data", [("bird", DataConfig(downscale=8)), ("fern", DataConfig(downscale=4))])

@@ -10,12 +10,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sadgs.config import DensifyConfig, GeometryConfig
+from sadgs.config import DataConfig, DensifyConfig, GeometryConfig
 from sadgs.errors import SadgsError
 from sadgs.gaussians.model import SH_C0
 from sadgs.geometry.densify import make_strategy, reset_opacity, reset_opacity_due
 from sadgs.geometry.images import ImageCache
-from sadgs.geometry.init import initial_gaussians, knn_log_scales, random_points_in_view
+from sadgs.geometry.init import gaussians_from_points, knn_log_scales, random_points_in_view, seed_points
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.geometry.trainer import active_sh_degree, means_lr
 from sadgs.synthetic.views import look_at as world_to_camera_looking_at
@@ -78,7 +78,9 @@ def _scene(points=None, colors=None) -> Scene:
 def test_init_from_sparse_points_is_the_3dgs_init():
     points = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
     colors = np.random.default_rng(1).integers(0, 256, size=(50, 3)).astype(np.uint8)
-    g = initial_gaussians(_scene(points, colors), sh_degree=3, init_opacity=0.1, knn=3, random_points=0, seed=0)
+    chosen = seed_points(_scene(points, colors), GeometryConfig(init="sparse"), DataConfig(), images=None)
+    assert chosen.report["method"] == "sparse" and np.array_equal(chosen.colors, colors)
+    g = gaussians_from_points(chosen.points, chosen.colors / 255.0, sh_degree=3, init_opacity=0.1, knn=3)
     g.validate()
     assert torch.equal(g.means, torch.from_numpy(points))
     assert torch.allclose(torch.sigmoid(g.logit_opacities), torch.full((50,), 0.1))
@@ -95,10 +97,11 @@ def test_random_init_points_are_seen_by_a_camera():
     from sadgs.geometry.init import _visible_in_any
 
     assert _visible_in_any(pts.astype(np.float64), scene.cameras).all()
-    g = initial_gaussians(scene, sh_degree=1, init_opacity=0.1, knn=3, random_points=200, seed=0)
-    assert len(g) == 200 and g.shN.shape == (200, 3, 3)
+    chosen = seed_points(scene, GeometryConfig(init="random", init_random_points=200), DataConfig(), images=None)
+    assert chosen.points.shape == (200, 3) and chosen.report == {"method": "random", "points": 200}
+    assert _visible_in_any(chosen.points.astype(np.float64), scene.cameras).all()
     with pytest.raises(SadgsError, match="init-random-points"):
-        initial_gaussians(scene, sh_degree=1, init_opacity=0.1, knn=3, random_points=0, seed=0)
+        seed_points(scene, GeometryConfig(init="random", init_random_points=0), DataConfig(), images=None)
 
 
 def test_means_lr_decays_exponentially_from_start_to_final_times_extent():

@@ -92,25 +92,6 @@ def gaussians_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int
     )
 
 
-def initial_gaussians(scene: Scene, sh_degree: int, init_opacity: float, knn: int, random_points: int,
-                      seed: int) -> Gaussians:
-    """The Gaussians of the scene's sparse points, or of `random_points` random points when it has none."""
-    rng = np.random.default_rng(seed)
-    if scene.points is not None and len(scene.points) > 0:
-        points = np.asarray(scene.points, dtype=np.float32)
-        if scene.point_colors is not None:
-            colors = np.asarray(scene.point_colors, dtype=np.float32) / 255.0
-        else:
-            colors = np.full_like(points, 0.5)
-    else:
-        if random_points <= 0:
-            raise input_error(scene.root, "the scene has no sparse points and --geometry.init-random-points is 0",
-                              "set --geometry.init-random-points to a positive number")
-        points = random_points_in_view(scene, random_points, rng)
-        colors = rng.random(points.shape).astype(np.float32)
-    return gaussians_from_points(points, colors, sh_degree, init_opacity, knn)
-
-
 # ---- choosing the initial points ------------------------------------------------------------------------
 def initial_budget(cfg: GeometryConfig) -> int:
     """The most initial Gaussians: `init_max_share` of the densification cap (what a run starts with at most,
