@@ -13,7 +13,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -160,16 +160,28 @@ def load_anchors(directory: Path | str) -> Anchors:
     )
 
 
-def consensus_rows(anchors: Anchors) -> list[tuple[int, str, int, int]]:
-    """Per object: (track id, name, descriptions kept, descriptions dropped by τ), what τ did to each anchor."""
-    return [(i, name, len(anchors.kept[i]), len(anchors.dropped[i])) for i, name in zip(anchors.ids, anchors.names)]
+class ConsensusRow(NamedTuple):
+    """What τ did to one object's anchor."""
+
+    track: int
+    name: str
+    kept: int
+    """Descriptions inside the consensus."""
+    dropped: int
+    """Descriptions τ left out."""
+
+
+def consensus_rows(anchors: Anchors) -> list[ConsensusRow]:
+    """One row per object, in the anchors' order."""
+    return [ConsensusRow(i, name, len(anchors.kept[i]), len(anchors.dropped[i]))
+            for i, name in zip(anchors.ids, anchors.names)]
 
 
 def consensus_summary(anchors: Anchors) -> str:
     """One line: how many descriptions τ kept and dropped, and the objects that lost the most."""
     rows = consensus_rows(anchors)
-    kept, dropped = sum(r[2] for r in rows), sum(r[3] for r in rows)
-    worst = sorted((r for r in rows if r[3]), key=lambda r: (-r[3] / (r[2] + r[3]), r[0]))[:3]
+    kept, dropped = sum(r.kept for r in rows), sum(r.dropped for r in rows)
+    worst = sorted((r for r in rows if r.dropped), key=lambda r: (-r.dropped / (r.kept + r.dropped), r.track))[:3]
     line = f"anchors (τ = {anchors.tau}, {anchors.encoder}): {len(rows)} objects, {kept} descriptions kept, {dropped} dropped"
     if worst:
         line += "; most dropped: " + ", ".join(f"{name!r} {d} of {k + d}" for _, name, k, d in worst)

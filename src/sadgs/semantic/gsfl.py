@@ -20,7 +20,7 @@ when the scene is scaled (a pixel where D â‰¤ 0, i.e. no Gaussian seen, gets |âˆ
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -237,8 +237,21 @@ class ViewFeedback:
     refinement: Refinement | None
 
 
-DIAGNOSTIC_COLUMNS = ("step", "view", "active", "tau_conf", "mean_consistency", "update_rate", "fixed", "broken")
-"""One row per training iteration in `GeoSemanticFeedback.rows` (fixed/broken: ground-truth counts, "" without)."""
+class GSFLRow(NamedTuple):
+    """One training iteration of `GeoSemanticFeedback.rows` (gsfl.csv's row)."""
+
+    step: int
+    view: int
+    active: int
+    tau_conf: float
+    mean_consistency: float
+    update_rate: float
+    fixed: int | str
+    """Ground-truth counts of the relabelling ("" where the scene has no ground truth)."""
+    broken: int | str
+
+
+DIAGNOSTIC_COLUMNS = GSFLRow._fields
 
 
 class GeoSemanticFeedback:
@@ -259,7 +272,7 @@ class GeoSemanticFeedback:
         self.anchors = anchors.detach().clone()
         self.ema = AnchorEMA(anchors.shape[0], anchors.shape[1], anchors.device)
         self.instance_of_label = instance_of_label
-        self.rows: list[tuple] = []
+        self.rows: list[GSFLRow] = []
 
     @property
     def depth_lambda(self) -> float:
@@ -300,8 +313,8 @@ class GeoSemanticFeedback:
         if self.instance_of_label is not None and true_ids is not None and result.refinement is not None:
             counts = count_truth(labels.cpu().numpy(), result.labels.cpu().numpy(), true_ids, self.instance_of_label)
             fixed, broken = counts.fixed, counts.broken
-        self.rows.append((step, view, int(result.active), result.tau_conf, result.mean_consistency, result.update_rate,
-                          fixed, broken))
+        self.rows.append(GSFLRow(step, view, int(result.active), result.tau_conf, result.mean_consistency,
+                                 result.update_rate, fixed, broken))
         if result.active and self.cfg.anchor_ema:
             self.ema.accumulate(projected.detach(), labels)  # the tracked mask, not M'
             if self.anchor_update_due(step):
@@ -320,11 +333,11 @@ class GeoSemanticFeedback:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything that changes while training: the anchors, the EMA's sums and the diagnostics rows."""
-        return {"anchors": self.anchors.detach().cpu().clone(), "ema": self.ema.state_dict(), "rows": list(self.rows)}
+        return {"anchors": self.anchors.detach().cpu().clone(), "ema": self.ema.state_dict(), "rows": [tuple(r) for r in self.rows]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if tuple(state["anchors"].shape) != tuple(self.anchors.shape):
             raise ValueError(f"GSFL state has {tuple(state['anchors'].shape)} anchors, this run {tuple(self.anchors.shape)}")
         self.anchors = state["anchors"].to(dtype=self.anchors.dtype, device=self.anchors.device).clone()
         self.ema.load_state_dict(state["ema"])
-        self.rows = [tuple(r) for r in state["rows"]]
+        self.rows = [GSFLRow(*r) for r in state["rows"]]

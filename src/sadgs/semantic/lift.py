@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -39,14 +39,34 @@ from sadgs.config import SemanticConfig, to_dict
 from sadgs.errors import input_error
 from sadgs.io import atomic_path, read_json, write_json, write_text
 from sadgs.semantic.data import SemanticData, TrainingView, background_vector
-from sadgs.semantic.gsfl import anchor_similarity, consistency_score, depth_edge, geometric_lambda, refine_labels
+from sadgs.semantic.gsfl import (
+    GSFLRow,
+    anchor_similarity,
+    consistency_score,
+    depth_edge,
+    geometric_lambda,
+    refine_labels,
+)
 from sadgs.semantic.head import AnchorMixture, save_head
 from sadgs.semantic.truth import TruthReport, count_truth
 from sadgs.semantic.state import CHECKPOINT_VERSION
 from sadgs.training import StepHook, run_training
 
 LIFT_FORMAT = "sadgs-lift/1"
-ROUND_COLUMNS = ("round", "view", "tau_conf", "mean_consistency", "update_rate", "fixed", "broken")
+class RoundRow(NamedTuple):
+    """One training view of one relabelling round (gsfl_rounds.csv's row)."""
+
+    round: int
+    view: int
+    tau_conf: float
+    mean_consistency: float
+    update_rate: float
+    fixed: int | str
+    """Ground-truth counts of the relabelling ("" where the scene has no ground truth)."""
+    broken: int | str
+
+
+ROUND_COLUMNS = RoundRow._fields
 """One row per view of each GSFL round in `gsfl_rounds.csv` (fixed/broken: ground-truth counts, "" without)."""
 
 
@@ -96,7 +116,7 @@ class LiftState:
         self.pi: torch.Tensor | None = None
         self.step = 0
         self.train_seconds = 0.0
-        self.rows: list[tuple] = []
+        self.rows: list[RoundRow] = []
         self.truth = TruthReport()
 
     def view_labels(self, view: TrainingView, foreground_labels: torch.Tensor) -> torch.Tensor:
@@ -150,7 +170,7 @@ class LiftState:
                 fixed, broken = counts.fixed, counts.broken
                 if pass_ == self.rounds:
                     self.truth.frames[view.camera.name] = counts
-            self.rows.append((pass_, index, tau, mean_c, refinement.update_rate, fixed, broken))
+            self.rows.append(RoundRow(pass_, index, tau, mean_c, refinement.update_rate, fixed, broken))
         self.vote(view, self.view_labels(view, foreground))
         self.step += 1
         if index == len(views) - 1:  # the pass is complete: its votes are the field
@@ -161,7 +181,7 @@ class LiftState:
     def postfix(self) -> dict[str, str]:
         shown = {"pass": f"{min(self.step // len(self.data.views), self.rounds)}/{self.rounds}"}
         if self.rows:
-            shown.update(C=f"{self.rows[-1][3]:.3f}", upd=f"{self.rows[-1][4]:.4f}")
+            shown.update(C=f"{self.rows[-1].mean_consistency:.3f}", upd=f"{self.rows[-1].update_rate:.4f}")
         return shown
 
     def save_checkpoint(self, path: Path) -> None:
@@ -169,7 +189,7 @@ class LiftState:
             "version": CHECKPOINT_VERSION, "method": "lift", "semantic": to_dict(self.scfg),
             "track_ids": self.data.track_ids, "n_gaussians": len(self.data.gaussians), "step": self.step,
             "votes": self.votes.cpu(), "objects": None if self.objects is None else self.objects.cpu(),
-            "weights": None if self.weights is None else self.weights.cpu(), "rows": list(self.rows),
+            "weights": None if self.weights is None else self.weights.cpu(), "rows": [tuple(r) for r in self.rows],
             "truth": {name: counts.__dict__ for name, counts in self.truth.frames.items()},
             "train_seconds": self.train_seconds,
         }
@@ -189,7 +209,7 @@ class LiftState:
         if saved["objects"] is not None:
             self.objects, self.weights = saved["objects"].to(device), saved["weights"].to(device)
             self.pi = dense(self.objects, self.weights, self.votes.shape[1])
-        self.rows = [tuple(r) for r in saved["rows"]]
+        self.rows = [RoundRow(*r) for r in saved["rows"]]
         self.truth = TruthReport({name: TruthCounts(**counts) for name, counts in saved["truth"].items()})
 
 
@@ -279,11 +299,12 @@ def lift(data: SemanticData, checkpoint: dict[str, Any] | None = None, on_step: 
         write_text(out_dir / "gsfl_rounds.csv", ",".join(ROUND_COLUMNS) + "\n"
                    + "".join(f"{r},{v},{t:.5f},{c:.6f},{u:.6f},{fx},{br}\n" for r, v, t, c, u, fx, br in rows))
         # the per-iteration figure of the distilled field, one "iteration" per view of each round
-        plot_gsfl(out_dir / "gsfl.png", [(i, v, 1, t, c, u, fx, br) for i, (_, v, t, c, u, fx, br) in enumerate(rows)], 0)
+        plot_gsfl(out_dir / "gsfl.png", [GSFLRow(i, r.view, 1, r.tau_conf, r.mean_consistency, r.update_rate, r.fixed,
+                                                 r.broken) for i, r in enumerate(rows)], 0)
         outputs += [out_dir / "gsfl_rounds.csv", out_dir / "gsfl.png"]
-        last = [r for r in rows if r[0] == state.rounds]
-        metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r[3] for r in last]))
-        metrics["gsfl_final_update_rate"] = float(np.mean([r[4] for r in last]))
+        last = [r for r in rows if r.round == state.rounds]
+        metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r.mean_consistency for r in last]))
+        metrics["gsfl_final_update_rate"] = float(np.mean([r.update_rate for r in last]))
         if state.truth.frames:
             write_json(out_dir / "gsfl_truth.json", state.truth.as_dict())
             write_text(out_dir / "gsfl_truth.csv", state.truth.csv())

@@ -46,11 +46,11 @@ def write_outputs(data: SemanticData, state: TrainingState, out_dir: Path) -> di
     save_head(state.head, out_dir, encoder=data.anchor_set.encoder)
     outputs += [out_dir / "point_cloud.ply", out_dir / "head.safetensors", out_dir / "head.json"]
     write_text(out_dir / "loss.csv", "step,view,loss\n" + "".join(f"{s},{v},{l:.6f}\n" for s, v, l in state.loss_rows))
-    plot_loss(out_dir / "loss.png", [r[0] for r in state.loss_rows], [r[2] for r in state.loss_rows])
+    plot_loss(out_dir / "loss.png", [r.step for r in state.loss_rows], [r.loss for r in state.loss_rows])
     outputs += [out_dir / "loss.csv", out_dir / "loss.png"]
     n = len(state.loss_rows)
-    tail = [r[2] for r in state.loss_rows[-max(1, n // 10) :]]
-    head_ = [r[2] for r in state.loss_rows[: max(1, n // 10)]]
+    tail = [r.loss for r in state.loss_rows[-max(1, n // 10) :]]
+    head_ = [r.loss for r in state.loss_rows[: max(1, n // 10)]]
     metrics: dict[str, Any] = {
         "iterations": scfg.iterations,
         "targets": scfg.targets,
@@ -76,15 +76,15 @@ def write_outputs(data: SemanticData, state: TrainingState, out_dir: Path) -> di
         )
         plot_gsfl(out_dir / "gsfl.png", rows, feedback.schedule.warmup)
         outputs += [out_dir / "gsfl.csv", out_dir / "gsfl.png"]
-        active = [r for r in rows if r[2]]
+        active = [r for r in rows if r.active]
         last = active[-max(1, len(active) // 10) :] if active else []
         metrics["gsfl_warmup"] = feedback.schedule.warmup
         metrics["gsfl_anchor_every"] = feedback.schedule.anchor_every
         metrics["gsfl_anchor_updates"] = feedback.anchor_updates
         metrics["gsfl_depth_term"] = scfg.gsfl.depth_term
-        metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r[4] for r in last])) if last else None
-        metrics["gsfl_final_update_rate"] = float(np.mean([r[5] for r in last])) if last else None
-        metrics["gsfl_mean_update_rate"] = float(np.mean([r[5] for r in active])) if active else None
+        metrics["gsfl_final_mean_consistency"] = float(np.nanmean([r.mean_consistency for r in last])) if last else None
+        metrics["gsfl_final_update_rate"] = float(np.mean([r.update_rate for r in last])) if last else None
+        metrics["gsfl_mean_update_rate"] = float(np.mean([r.update_rate for r in active])) if active else None
         report = final_truth_pass(data, state, feedback)
         if report is not None:
             write_json(out_dir / "gsfl_truth.json", report.as_dict())

@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from sadgs.io import write_figure
+from sadgs.semantic.gsfl import GSFLRow
 
 
 def running_mean(values: Sequence[float], window: int) -> np.ndarray:
@@ -50,24 +51,24 @@ def plot_loss(path: Path, steps: Sequence[int], losses: Sequence[float]) -> None
     _save(fig, path)
 
 
-def plot_gsfl(path: Path, rows: Sequence[tuple], warmup: int) -> None:
+def plot_gsfl(path: Path, rows: Sequence[GSFLRow], warmup: int) -> None:
     """Mean consistency C and the update rate per iteration, τ_conf, and the activation step."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [r[0] for r in rows]
+    steps = [r.step for r in rows]
     window = _window(len(rows))
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    ax.plot(steps, running_mean([r[4] for r in rows], window), color="C0", label="mean C (foreground)")
-    ax.plot(steps, [r[3] for r in rows], color="C0", ls="--", lw=1, label=r"$\tau_{conf}$")
+    ax.plot(steps, running_mean([r.mean_consistency for r in rows], window), color="C0", label="mean C (foreground)")
+    ax.plot(steps, [r.tau_conf for r in rows], color="C0", ls="--", lw=1, label=r"$\tau_{conf}$")
     ax.set_xlabel("semantic iteration")
     ax.set_ylabel("consistency C")
     ax.set_ylim(0, 1)
     ax.axvline(warmup, color="0.5", ls=":", lw=1)
     right = ax.twinx()
-    right.plot(steps, running_mean([r[5] for r in rows], window), color="C3", label="update rate")
+    right.plot(steps, running_mean([r.update_rate for r in rows], window), color="C3", label="update rate")
     right.set_ylabel("update rate (fraction of foreground relabelled)", color="C3")
     right.set_ylim(bottom=0)
     lines = ax.get_lines()[:2] + right.get_lines()

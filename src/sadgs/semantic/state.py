@@ -10,7 +10,7 @@ consensus anchors. The per-view baseline uses its own targets and no GSFL.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -24,6 +24,14 @@ from sadgs.semantic.head import ProjectionHead
 from sadgs.semantic.loss import sad_loss
 
 CHECKPOINT_VERSION = 2
+
+
+class LossRow(NamedTuple):
+    """One training iteration of `TrainingState.loss_rows` (loss.csv's row)."""
+
+    step: int
+    view: int
+    loss: float
 
 
 class TrainingState:
@@ -52,7 +60,7 @@ class TrainingState:
         self.rng = np.random.default_rng(scfg.seed)
         self.order: list[int] = []
         self.step = 0
-        self.loss_rows: list[tuple] = []
+        self.loss_rows: list[LossRow] = []
         self.train_seconds = 0.0
 
     @property
@@ -88,14 +96,14 @@ class TrainingState:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        self.loss_rows.append((self.step, view_index, float(loss.detach())))
+        self.loss_rows.append(LossRow(self.step, view_index, float(loss.detach())))
         self.step += 1
 
     def postfix(self) -> dict[str, str]:
-        shown = {"loss": f"{self.loss_rows[-1][2]:.4f}"}
+        shown = {"loss": f"{self.loss_rows[-1].loss:.4f}"}
         if self.feedback is not None and self.feedback.rows:
             row = self.feedback.rows[-1]
-            shown.update(C=f"{row[4]:.3f}", upd=f"{row[5]:.4f}")
+            shown.update(C=f"{row.mean_consistency:.3f}", upd=f"{row.update_rate:.4f}")
         return shown
 
     def save_checkpoint(self, path: Path) -> None:
@@ -112,7 +120,7 @@ class TrainingState:
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "order": list(self.order),
-            "loss_rows": self.loss_rows,
+            "loss_rows": [tuple(r) for r in self.loss_rows],
             "train_seconds": self.train_seconds,
         }
         with atomic_path(path) as tmp:
@@ -132,7 +140,7 @@ class TrainingState:
         torch.set_rng_state(saved["torch_rng"])
         self.order = list(saved["order"])
         self.step = int(saved["step"])
-        self.loss_rows = [tuple(r) for r in saved["loss_rows"]]
+        self.loss_rows = [LossRow(*r) for r in saved["loss_rows"]]
         self.train_seconds = float(saved["train_seconds"])
 
 
