@@ -48,7 +48,7 @@ def _colmap_errors_and_width(sparse: Path) -> tuple[np.ndarray, int]:
 
 
 def triangulation_figures(data: Path, run_dir: Path, cfg) -> tuple[dict, object, object]:
-    from sadgs.geometry.points import image_source, triangulated_points
+    from sadgs.geometry.points_stage import image_source, triangulated_points
     from sadgs.runs import RunFolder
     from sadgs.scene import load_scene
 

@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("sadgs.scene.inspect:InspectCommand", "show what a capture folder holds (format, cameras, split, points) or what is wrong"),
     "synth": ("sadgs.synthetic.command:SynthCommand", "write a synthetic tabletop scene with ground truth and noisy priors"),
     "poses": ("sadgs.geometry.poses:PosesCommand", "camera poses of a folder of photos or a video (structure from motion, pycolmap) → a COLMAP capture"),
-    "points": ("sadgs.geometry.points:PointsCommand", "triangulate sparse points from a capture's known poses (pycolmap) into RUN/points"),
+    "points": ("sadgs.geometry.points_stage:PointsCommand", "triangulate sparse points from a capture's known poses (pycolmap) into RUN/points"),
     "geometry": ("sadgs.geometry.commands:GeometryCommand", "train the RGB Gaussian field (3DGS) of a scene"),
     "priors": ("sadgs.priors.commands:PriorsCommand", "2D priors: tracked masks, VLM descriptions, consensus anchors"),
     "semantic": ("sadgs.semantic.commands:SemanticCommand", "train the semantic field on frozen geometry (SAD + GSFL)"),

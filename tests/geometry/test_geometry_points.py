@@ -14,15 +14,8 @@ import pytest
 from sadgs.config import DataConfig, DensifyConfig, GeometryConfig, TriangulationConfig, preset
 from sadgs.errors import SadgsError
 from sadgs.geometry.init import check_init, initial_budget, seed_points
-from sadgs.geometry.points import (
-    choose_pairs,
-    depth_bounds,
-    epipolar_errors,
-    estimate_depth_bounds,
-    frustum_overlap,
-    frustum_points,
-    _fundamental,
-)
+from sadgs.geometry.frustum import choose_pairs, depth_bounds, estimate_depth_bounds, frustum_overlap, frustum_points
+from sadgs.geometry.triangulate import _fundamental, epipolar_errors
 from sadgs.scene.types import Camera, Scene
 from sadgs.synthetic.views import look_at
 
@@ -203,7 +196,7 @@ def test_fern_points_agree_with_its_own_colmap_model_and_geometry_reuses_them(sh
     from scipy.spatial import cKDTree
 
     from sadgs.cli import main
-    from sadgs.geometry.points import read_points
+    from sadgs.geometry.triangulate import read_points
     from sadgs.io import read_json
     from sadgs.scene import load_scene
 

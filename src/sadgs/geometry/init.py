@@ -15,7 +15,7 @@ import torch
 from sadgs.config import DataConfig, GeometryConfig
 from sadgs.errors import input_error
 from sadgs.gaussians.model import Gaussians, num_sh_bases, rgb_to_sh0
-from sadgs.geometry.points import PointSet
+from sadgs.geometry.frustum import PointSet
 from sadgs.geometry.sift import ImageSource
 from sadgs.scene.types import Camera, Scene
 
@@ -116,7 +116,7 @@ def resolved_init(cfg: GeometryConfig, scene: Scene) -> str:
 
 def _frustum(scene: Scene, images: ImageSource, count: int, rng: np.random.Generator) -> PointSet:
     """Frustum samples of the training views, between their bounds (the capture's, else estimated)."""
-    from sadgs.geometry.points import depth_bounds, frustum_points
+    from sadgs.geometry.frustum import depth_bounds, frustum_points
 
     bounds, source = depth_bounds(scene.train_cameras, scene.extent)
     result = frustum_points(scene.train_cameras, images, bounds, count, rng)
@@ -128,7 +128,8 @@ def _triangulated(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, image
                   rng: np.random.Generator, progress: bool) -> PointSet:
     """Triangulated points (kept in `run`'s RUN/points/, or a temporary folder without a run), topped up with
     frustum samples when pycolmap cannot run or finds fewer than `triangulation.min_points`."""
-    from sadgs.geometry.points import triangulate, triangulated_points
+    from sadgs.geometry.points_stage import triangulated_points
+    from sadgs.geometry.triangulate import triangulate
     from sadgs.scene.pycolmap_api import triangulation_unavailable
 
     missing = triangulation_unavailable()
@@ -164,7 +165,7 @@ def check_init(scene: Scene, cfg: GeometryConfig) -> str:
     """The initialisation `cfg.init` resolves to for `scene`, after the checks that need no work (so that
     `sadgs run` can make them before any stage): `sparse` needs the capture's points, `random` and `frustum`
     a positive `init_random_points`, `triangulate` two training views."""
-    from sadgs.geometry.points import require_two_views
+    from sadgs.geometry.triangulate import require_two_views
 
     method = resolved_init(cfg, scene)
     if method == "sparse" and (scene.points is None or len(scene.points) == 0):

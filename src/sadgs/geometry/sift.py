@@ -1,5 +1,5 @@
 """SIFT features and verified matches in a COLMAP database (pycolmap, on the CPU): the part that triangulation
-from known poses (`sadgs.geometry.points`) and structure from motion (`sadgs.geometry.poses`) share.
+from known poses (`sadgs.geometry.triangulate`) and structure from motion (`sadgs.geometry.poses`) share.
 
 Features are found on a grey copy of each image shrunk to a working size (longer side at most
 `max_image_size`, never enlarged) and stored at the resolution of the database's camera; pairs are matched

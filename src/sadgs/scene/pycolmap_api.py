@@ -1,4 +1,4 @@
-"""Whether the installed pycolmap can triangulate points from known poses (`sadgs.geometry.points`).
+"""Whether the installed pycolmap can triangulate points from known poses (`sadgs.geometry.triangulate`).
 
 It lives with the scene readers so that `sadgs inspect` can say what the geometry stage will do with a
 capture without points, without importing the geometry stage.
