@@ -260,6 +260,26 @@ def test_eval_and_query_steps_run_once_per_settings(tmp_path, minilm_encoder, ca
     assert list(ran) == ["query", "eval-lerf-ovs"]  # a new temperature redoes both
     assert json.loads((run_dir / "eval" / "lerf-ovs.json").read_text())["temperature"] == 0.5
     assert list(run_pipeline(scene, run_dir, variant("test", 0.5), queries=("green plant",), progress=False)) == ["query"]
+    other_masks = dataclasses.replace(variant("test", 0.5), query=dataclasses.replace(recorded.query, extract_level=0.5))
+    assert list(run_pipeline(scene, run_dir, other_masks, queries=("green plant",), progress=False)) == ["query"]
+    assert run_pipeline(scene, run_dir, other_masks, queries=("green plant",), progress=False) == {}
+
+
+def test_a_batch_task_is_complete_exactly_when_the_run_would_skip_every_stage(complete, toy_scene, tmp_path):
+    """`tasks.task_complete` walks the stages `run_pipeline` runs: a complete run of a posed capture (which has
+    no poses stage) is complete, also up to one of its stages; a stage it never runs, a query not yet made or a
+    stage whose output is gone is not."""
+    from sadgs.pipeline.tasks import Task, task_complete
+
+    def task(root: Path = complete[0], **given) -> Task:
+        return Task(name="t", where="t", root=root, log=tmp_path / "t.log", data=toy_scene, cfg=tiny_config(), **given)
+
+    assert task_complete(task()) and task_complete(task(stop_after="priors"))
+    assert not task_complete(task(stop_after="poses"))  # not a stage of a capture with poses: the run refuses it
+    assert not task_complete(task(queries=("red mug",)))
+    damaged = copy_of(complete[0], tmp_path)
+    (damaged.root / "semantic" / "metrics.json").unlink()
+    assert not task_complete(task(damaged.root)) and task_complete(task(damaged.root, stop_after="priors"))
 
 
 def test_run_command_continues_a_run_from_its_recorded_config(complete, toy_scene, tmp_path, capsys):

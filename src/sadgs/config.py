@@ -311,7 +311,8 @@ class QueryConfig:
     """What a query selects from the relevancy: its 2D masks and its 3D Gaussians."""
 
     relevancy_threshold: Optional[float] = 0.5
-    """A pixel belongs to the query's mask (which the 3D extraction also uses) when its relevancy exceeds this.
+    """A pixel belongs to the query's mask (which the 3D extraction uses with `extract_masks threshold`) when its
+    relevancy exceeds this.
     None: derived from the run's anchors and descriptions with the temperature (docs/queries.md, "Calibration derived from the run")."""
     min_opacity: float = 0.05
     """3D selection and localization ignore Gaussians more transparent than this: they barely contribute to
@@ -329,7 +330,8 @@ class QueryConfig:
     `scene`: a pixel of a training view belongs to the query's mask when its relevancy lies above
     `extract_level` of the way from the query's lowest to its highest relevancy over all training views, so
     every object the field ranks above the rest somewhere gets a mask, whatever range its scores span, and a view
-    without it stays empty. `threshold`: the masks of `sadgs query` (relevancy > `relevancy_threshold`)."""
+    without it stays empty; a pixel at or below relevancy 0.5 (no more like the query than its best competitor)
+    never does. `threshold`: the masks of `sadgs query` (relevancy > `relevancy_threshold`)."""
     extract_level: float = 0.7
     """With `extract_masks scene`: the share of the query's relevancy range a pixel must pass. 0.7 is the
     LERF-OVS protocol's mask rule (clip(2o − 1, 0, 1) > 0.4 on the min-max normalised map o, LangSplat's

@@ -181,7 +181,7 @@ def test_export_finds_the_object_when_no_pixel_reaches_the_absolute_threshold(ru
              "--query.extract-min-weight", "0.1")
     code, out, err = _cli(capsys, *given)
     assert code == 0, err
-    assert "relevancy above 0.7 of its range over the training views" in out and "wrote 20 of 45 Gaussians" in out
+    assert "relevancy above 0.7 of its range over the training views and above 0.5" in out and "wrote 20 of 45 Gaussians" in out
     np.testing.assert_allclose(load_ply(out_ply).means.mean(0).numpy(), LEFT, atol=0.05)
     out_ply.unlink()
     code, out, err = _cli(capsys, *given, "--query.extract-masks", "threshold")
@@ -190,22 +190,32 @@ def test_export_finds_the_object_when_no_pixel_reaches_the_absolute_threshold(ru
 
 def test_scene_range_masks_are_the_same_whether_the_maps_are_kept_or_rendered_again(run_dir: Path) -> None:
     from sadgs.config import RuntimeConfig
-    from sadgs.query.extract import mask_weights, relevancy_range
+    from sadgs.query.extract import mask_weights, relevancy_range, training_cameras
     from sadgs.query.field import SemanticField
     from sadgs.runtime import resolve_runtime
 
     field = SemanticField.open(run_dir, RunFolder(run_dir).load_config(), resolve_runtime(RuntimeConfig(device="cpu", backend="torch")))
     folded = field.folded(["red apple", "wooden chair"])
-    low, high, maps = relevancy_range(field, folded, field.cameras)
-    assert maps is not None and len(maps) == len(field.cameras)
+    cameras = training_cameras(field)
+    assert [c.name for c in cameras] == [c.name for c in field.cameras if c.split == "train"] and cameras
+    low, high, maps = relevancy_range(field, folded, cameras)
+    assert maps is not None and len(maps) == len(cameras)
     assert torch.equal(low, torch.stack([m.amin(dim=(1, 2)) for m in maps]).amin(0))
     assert torch.equal(high, torch.stack([m.amax(dim=(1, 2)) for m in maps]).amax(0)) and (high > low).all()
-    assert relevancy_range(field, folded, field.cameras, cache_bytes=0)[2] is None
+    assert relevancy_range(field, folded, cameras, cache_bytes=0)[2] is None
     kept = mask_weights(field, folded, None)
     again = mask_weights(field, folded, None, cache_bytes=0)
     for a, b in zip(kept, again):
         np.testing.assert_array_equal(a, b)
     assert kept[0][0, :20].sum() > 0 and kept[0][0, 20:40].sum() == 0  # the apple's masks: the left cluster only
+    assert mask_weights(field, field.folded(["quantum spaceship"]), None)[0].sum() == 0
+
+
+def test_the_scene_range_cut_is_the_level_of_the_range_never_below_the_neutral_relevancy() -> None:
+    from sadgs.query.extract import scene_range_cut
+
+    cut = scene_range_cut(torch.tensor([0.2, 0.1, 0.6]), torch.tensor([0.9, 0.45, 0.6]), 0.7)
+    torch.testing.assert_close(cut, torch.tensor([0.69, 0.5, 0.6]))  # a query whose best pixel is 0.45 gets no mask
 
 
 def test_export_keeps_the_connected_part_around_the_best_match() -> None:
@@ -285,7 +295,9 @@ def test_several_queries_share_one_extraction_pass_with_the_numbers_of_each_alon
          "no Gaussian puts 0.6 of its blending weight inside the masks of 'red apple' (relevancy > 1.000); lower "
          "--query.relevancy-threshold or --query.extract-share"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-min-weight", "1e6"),
-         "(relevancy above 0.7 of its range over the training views); lower --query.extract-level"),
+         "(relevancy above 0.7 of its range over the training views and above 0.5); lower --query.extract-level"),
+        (("export", "{run}", "--queries", "quantum spaceship", "--out", "{tmp}/x.ply"),
+         "no Gaussian puts 0.6 of its blending weight inside the masks of 'quantum spaceship' (relevancy above 0.7"),
         (("export", "{run}", "--queries", "red apple", "--out", "{tmp}/x.ply", "--query.extract-level", "1"),
          "--query.extract-level 1.0: must be in [0, 1)"),
         (("query", "{run}", "--queries", "red apple", "--query.extract-level", "-0.5"),

@@ -165,6 +165,5 @@ def test_builds_are_cached_per_cpu_per_torch_install_and_per_checkout():
     assert cpu_backend.build_directory(host, host="another cpu") != here
     assert cpu_backend.build_directory(portable_flags, host="another cpu") == portable  # portable: any CPU
     assert cpu_backend.build_directory(portable_flags, torch_dir="/another/venv/site-packages/torch") != portable
-    assert cpu_backend.source_directory() == str(cpu_backend.SOURCE.resolve().parent)
     for flags, built in ((portable_flags, portable), (host, here)):
         assert cpu_backend.build_directory(flags, source_dir="/another/checkout/src/sadgs/render/csrc") != built

@@ -186,17 +186,25 @@ def run_queries(run: RunFolder, queries: Sequence[str], cfg: PipelineConfig, run
         run_query(run.root, queries, (), cfg, runtime, verbose=False)
         for text in queries:
             record.output(run.query_dir(text) / "query.json")
-        record.metrics.update(queries=list(queries), temperature=cfg.decoding.temperature,
-                              relevancy_threshold=cfg.query.relevancy_threshold)
+        record.metrics.update(queries=list(queries), **query_settings(cfg))
+
+
+def query_settings(cfg: PipelineConfig) -> dict[str, Any]:
+    """What the query stage's outputs depend on besides the texts: the decoding and query sections (the masks,
+    the figures, the 3D extraction)."""
+    import json
+
+    from sadgs.config import to_dict
+
+    return json.loads(json.dumps({"decoding": to_dict(cfg.decoding), "query": to_dict(cfg.query)}))  # as the manifest holds it
 
 
 def queries_complete(run: RunFolder, queries: Sequence[str], cfg: PipelineConfig) -> bool:
-    """Complete, for the same texts and decoding settings (otherwise they are redone)."""
+    """Complete, for the same texts and query settings (otherwise they are redone)."""
     if not run.is_complete("query"):
         return False
     metrics = run.manifest()["stages"]["query"].get("metrics", {})
-    return (metrics.get("queries") == list(queries) and metrics.get("temperature") == cfg.decoding.temperature
-            and metrics.get("relevancy_threshold") == cfg.query.relevancy_threshold)
+    return metrics.get("queries") == list(queries) and {k: metrics.get(k) for k in ("decoding", "query")} == query_settings(cfg)
 
 
 def eval_complete(run: RunFolder, cfg: PipelineConfig) -> bool:

@@ -86,7 +86,9 @@ def task_complete(task: Task) -> bool:
         eval_stage_name(cfg.evaluation.protocol): lambda: eval_complete(run, cfg),
     }
     names = stage_names(find_poses, bool(task.queries), cfg)
-    if task.stop_after in names:
+    if task.stop_after is not None:
+        if task.stop_after not in names:
+            return False  # the run refuses an unknown stage: running it reports why
         names = names[:names.index(task.stop_after) + 1]
     return all(checks[name]() if name in checks else run.is_complete(name) for name in names)
 

@@ -9,9 +9,10 @@ a constant per-Gaussian value x_i = 1 and backpropagating the mask gives exactly
 of the same render, so a run's queries share one pass over the views.
 
 The masks (`query.extract_masks`): by default the query's relevancy above `extract_level` of its range over
-all training views (the LERF-OVS protocol's min-max rule, over the views together so that a view without the
-object stays empty); the two protocols never use an absolute threshold, and a field whose scores for an object
-never reach one would otherwise export nothing. The viewer passes its slider's absolute threshold instead.
+all training views (the LERF-OVS protocol's min-max rule on the raw relevancy, over the views together so that
+a view without the object stays empty) and above the neutral 0.5; the protocols never use an absolute
+threshold, and a field whose scores for an object never reach one would otherwise export nothing. The viewer
+passes its slider's absolute threshold instead.
 
 Selected: Gaussians at least `min_opacity` opaque, seen (total weight ≥ `extract_min_weight`), with at
 least `extract_share` of their weight inside the masks; of those, the connected part (two Gaussians touch
@@ -50,8 +51,17 @@ class Extraction:
 
 
 MAP_CACHE_BYTES = 512 << 20
-"""The relevancy maps of the training views are kept between the range pass and the weight pass while they
-fit in this; beyond it they are rendered again."""
+"""The relevancy maps of the training views are kept (in host memory) between the range pass and the weight
+pass while they fit in this; beyond it they are rendered again."""
+NEUTRAL_RELEVANCY = 0.5
+"""The scene-range masks never take a pixel at or below this relevancy: there the query is no more like the
+pixel's feature than its best competitor is (a canonical phrase, or in the scene-aware mode an unnamed
+object), so a query the scene does not hold exports nothing."""
+
+
+def training_cameras(field: SemanticField) -> list[Camera]:
+    """The views the extraction sums over: the training views, or all views when the scene has no split."""
+    return [c for c in field.cameras if c.split == "train"] or list(field.cameras)
 
 
 def relevancy_range(field: SemanticField, folded: FoldedQuery, cameras: Sequence[Camera], progress: bool = False,
@@ -70,33 +80,40 @@ def relevancy_range(field: SemanticField, folded: FoldedQuery, cameras: Sequence
         low = torch.minimum(low, rel.amin(dim=(1, 2)).float().cpu())
         high = torch.maximum(high, rel.amax(dim=(1, 2)).float().cpu())
         if keep:
-            maps.append(rel)
+            maps.append(rel.cpu())
     return low, high, maps if keep else None
 
 
-def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: Optional[float],
-                 progress: bool = False, cache_bytes: int = MAP_CACHE_BYTES) -> tuple[np.ndarray, np.ndarray]:
+def scene_range_cut(low: torch.Tensor, high: torch.Tensor, level: float) -> torch.Tensor:
+    """The scene-range masks' relevancy cut per query: `level` of the way from its lowest to its highest relevancy
+    over the training views, and never below `NEUTRAL_RELEVANCY`."""
+    return (low + level * (high - low)).clamp_min(NEUTRAL_RELEVANCY)
+
+
+def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: Optional[float], progress: bool = False,
+                 cache_bytes: int = MAP_CACHE_BYTES) -> tuple[np.ndarray, np.ndarray]:
     """(inside, seen): per Gaussian, the blending weight it puts inside each folded query's mask, (Q, N), and
     over the view, (N,), summed over the training views (all views when the scene has no split). The masks are
-    relevancy > `threshold`, or with None the scene-range masks of the module docstring. One render of Q + 1
+    relevancy > `threshold`, or with None the scene-range masks of the module docstring (`scene_range_cut`).
+    One render of Q + 1
     channels and one backward pass per view, whatever the number of queries."""
     from tqdm import tqdm
 
     from sadgs.render import render_gaussians
 
-    cameras = [c for c in field.cameras if c.split == "train"] or list(field.cameras)
+    cameras = training_cameras(field)
     gaussians = field.gaussians
     n, queries = len(gaussians), folded.n_queries
     if threshold is None:
         low, high, maps = relevancy_range(field, folded, cameras, progress, cache_bytes)
-        cut = (low + field.cfg.query.extract_level * (high - low)).to(field.device)[:, None, None]
+        cut = scene_range_cut(low, high, field.cfg.query.extract_level).to(field.device)[:, None, None]
     inside = torch.zeros(queries, n, dtype=torch.float64)
     seen = torch.zeros(n, dtype=torch.float64)
     # disable=None: tqdm's rule, a bar on a terminal only (an export's one-line error stays one line in a log)
     for index, camera in enumerate(tqdm(cameras, desc=f"3D extraction of {folded.n_queries} queries", unit="view",
                                         disable=None if progress else True)):
         if threshold is None:
-            rel = maps[index] if maps is not None else field.relevancy_maps(camera, folded)
+            rel = maps[index].to(field.device) if maps is not None else field.relevancy_maps(camera, folded)
             masks = rel > cut  # equal lowest and highest: nothing passes
         else:
             masks = segment(field.relevancy_maps(camera, folded), threshold)
@@ -116,7 +133,8 @@ def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: Optional[
 def mask_rule(field: SemanticField, threshold: Optional[float] = None) -> str:
     """How `extract_objects(field, ..., threshold)` makes its masks, for messages and query.json."""
     if threshold is None and field.cfg.query.extract_masks == "scene":
-        return f"relevancy above {field.cfg.query.extract_level:g} of its range over the training views"
+        return (f"relevancy above {field.cfg.query.extract_level:g} of its range over the training views "
+                f"and above {NEUTRAL_RELEVANCY:g}")
     return f"relevancy > {field.threshold if threshold is None else threshold:.3f}"
 
 
