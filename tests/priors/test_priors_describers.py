@@ -14,15 +14,15 @@ import pytest
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.describers import (
+from sadgs.priors.describe import (
     AnswerCache,
-    OpenAIDescriber,
     clean_answer,
     describe_tracks,
     descriptions_from_file,
     outlined_crop,
     select_views,
 )
+from sadgs.priors.vlm_openai import OpenAIDescriber
 from sadgs.priors.formats import write_descriptions
 
 

@@ -8,7 +8,8 @@ import pytest
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.describers import AnswerCache, QwenVLDescriber, describe_tracks, outlined_crop
+from sadgs.priors.describe import AnswerCache, describe_tracks, outlined_crop
+from sadgs.priors.vlm_qwen import QwenVLDescriber
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")

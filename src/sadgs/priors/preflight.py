@@ -21,7 +21,9 @@ from pathlib import Path
 
 from sadgs.config import PriorsConfig, TextEncoderConfig
 from sadgs.errors import SadgsError, input_error
-from sadgs.priors.describers import check_openai_server, check_qwen_folder, parse_describer_spec
+from sadgs.priors.describers import parse_describer_spec
+from sadgs.priors.vlm_openai import check_openai_server
+from sadgs.priors.vlm_qwen import check_qwen_folder
 from sadgs.priors.formats import read_descriptions
 from sadgs.priors.masks import (
     MaskSpec,

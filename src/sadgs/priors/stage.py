@@ -20,15 +20,8 @@ from tqdm import tqdm
 from sadgs.config import PipelineConfig, PriorsConfig
 from sadgs.errors import SadgsError
 from sadgs.io import write_json
-from sadgs.priors.describers import (
-    AnswerCache,
-    build_describer,
-    describe_tracks,
-    descriptions_from_file,
-    outlined_crop,
-    parse_describer_spec,
-    select_views,
-)
+from sadgs.priors.describe import AnswerCache, describe_tracks, descriptions_from_file, outlined_crop, select_views
+from sadgs.priors.describers import build_describer, parse_describer_spec
 from sadgs.priors.formats import write_descriptions, write_track_mask
 from sadgs.priors.masks import MaskSpec, parse_mask_spec
 from sadgs.priors.preflight import preflight_priors
