@@ -405,7 +405,8 @@ class BenchCommand:
     bleeding, inconsistency, merge, split, swap, leakage, missed, spurious, reentry, all. None: the spec's own noise."""
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     """Variants to run: per-view targets, SAD only, SAD+GSFL, SAD+GSFL absolute ∇D, SAD+GSFL relative ∇D/D,
-    SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA."""
+    SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA (distilled), and lift, lift+GSFL, lift+GSFL w/o gate 1
+    (the lifted field)."""
     preset: PresetName = "demo"
     """Starting values of every run: `demo` (small and fast, deterministic), `offline` or `paper` (see `sadgs run --help`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
