@@ -154,10 +154,12 @@ def test_query_uses_the_runs_temperature_and_threshold(fern_run):
 @pytest.mark.shared
 def test_export_override_is_reported_and_recorded(run_copy, tmp_path):
     out = tmp_path / "fern.ply"
-    result = sadgs("export", run_copy, "--queries", "fern", "--out", out, "--query.relevancy-threshold", "0.3")
+    result = sadgs("export", run_copy, "--queries", "fern", "--out", out, "--query.relevancy-threshold", "0.3",
+                   "--query.extract-masks", "threshold")
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "query.relevancy_threshold 0.6 → 0.3" in result.stdout
-    assert manifest(run_copy)["overrides"][-1]["changes"] == ["query.relevancy_threshold 0.6 → 0.3"]
+    assert "query.relevancy_threshold 0.6 → 0.3" in result.stdout and "masks: relevancy > 0.300" in result.stdout
+    assert manifest(run_copy)["overrides"][-1]["changes"] == ["query.extract_masks scene → threshold",
+                                                              "query.relevancy_threshold 0.6 → 0.3"]
     from sadgs.gaussians.ply import load_ply
 
     assert len(load_ply(out)) > 0
