@@ -95,8 +95,7 @@ def mask_weights(field: SemanticField, folded: FoldedQuery, threshold: Optional[
     """(inside, seen): per Gaussian, the blending weight it puts inside each folded query's mask, (Q, N), and
     over the view, (N,), summed over the training views (all views when the scene has no split). The masks are
     relevancy > `threshold`, or with None the scene-range masks of the module docstring (`scene_range_cut`).
-    One render of Q + 1
-    channels and one backward pass per view, whatever the number of queries."""
+    One render of Q + 1 channels and one backward pass per view, whatever the number of queries."""
     from tqdm import tqdm
 
     from sadgs.render import render_gaussians
