@@ -250,6 +250,18 @@ class GSFLConfig:
     gate2: bool = True
     gate3: bool = True
     anchor_ema: bool = True
+    gates: Literal["paper", "adaptive"] = "paper"
+    """`paper`: Algorithm 1's tests with the fixed τ_conf, τ_acc and δ, relabelling only to another anchor.
+    `adaptive`: the same tests with thresholds taken from the run: Gate 1 on C rescaled between what a pixel of
+    its label's nearest other target scores and 1, a margin per pair of targets from their distance and each
+    class's similarity spread in the view, and the background as a relabel target for pixels connected to a depth
+    silhouette (docs/gsfl.md, "Adaptive gates")."""
+    adaptive_without: Tuple[Literal["relative-gate1", "pair-margin", "background"], ...] = ()
+    """`adaptive` only: the parts switched off, for the ablation (`relative-gate1`, `pair-margin`: the paper's
+    τ_conf test or δ instead; `background`: no relabelling to background)."""
+    silhouette_angle: float = 80.0
+    """`adaptive` background target: a depth step is a silhouette when it is steeper than a surface seen this many
+    degrees from its normal, |∇D|/D > tan(angle)/f with f the focal length in pixels."""
     rounds: int = 3
     """`lift` only: relabelling rounds (render π per training view, score, gate, recompute the votes from M');
     τ_conf ramps from `tau_conf_start` to `tau_conf_end` over them (3: the start, middle and end of the paper's

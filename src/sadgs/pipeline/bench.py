@@ -23,6 +23,7 @@ What a task printed goes to `<its folder>.log` beside it (e.g. DIR/seed_0.log, .
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import sys
 from dataclasses import dataclass, field
@@ -68,7 +69,22 @@ VARIANTS: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {
 """Benchmark variant → how it changes the semantic config (geometry and priors are shared): `per-view`, `SAD`
 variants distil (`--semantic.method distill`), `lift` variants lift the anchors in closed form with GSFL as
 rounds. `SAD+GSFL` and the ablations keep the configured geometric term (`--semantic.gsfl.depth-term`); the two
-named ones set it."""
+named ones set it. `adaptive` variants use `--semantic.gsfl.gates adaptive`, `w/o <part>` without that part."""
+
+
+def _adaptive_variants() -> dict[str, Callable[[SemanticConfig], SemanticConfig]]:
+    """`<method> adaptive` and, per part, `<method> adaptive w/o <part>` for both methods."""
+    parts = {"relative gate 1": "relative-gate1", "pair margin": "pair-margin", "background": "background"}
+    variants: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {}
+    for method, name in (("distill", "SAD+GSFL"), ("lift", "lift+GSFL")):
+        variants[f"{name} adaptive"] = functools.partial(_gsfl, method=method, enabled=True, gates="adaptive")
+        for part, flag in parts.items():
+            variants[f"{name} adaptive w/o {part}"] = functools.partial(
+                _gsfl, method=method, enabled=True, gates="adaptive", adaptive_without=(flag,))
+    return variants
+
+
+VARIANTS.update(_adaptive_variants())
 
 DEFAULT_VARIANTS = ("per-view targets", "SAD only", "SAD+GSFL", "SAD+GSFL w/o gate 1", "SAD+GSFL w/o gate 2",
                     "SAD+GSFL w/o gate 3")
@@ -84,7 +100,8 @@ METRICS = (("miou", "mIoU (%)"), ("loc_acc", "loc. acc. (%)"), ("gsfl_fixed_shar
 """bench.json's per-cell numbers and their table headings. The `stopped_*` shares are of the tracker's wrong pixels
 in GSFL's final pass: not a candidate (Gate 1), candidate with s_k* < τ_acc (Gate 2's test), candidate with
 s_k* − s_(2) < δ (Gate 3's test; the last two overlap and are counted whether or not the gate is on);
-`wrong_on_background`: wrong pixels on true background, which GSFL cannot fix (it relabels only to an anchor)."""
+`wrong_on_background`: wrong pixels on true background, which only the adaptive gates' background target can fix
+(the paper's relabel only to an anchor)."""
 
 
 def variant_slug(name: str) -> str:
@@ -173,7 +190,8 @@ def cell_numbers(run: RunFolder) -> dict[str, Optional[float]]:
     numbers.update(
         gsfl_fixed_share=share("fixed", wrong),
         gsfl_broken_share=share("broken", truth["right"]) if truth else None,
-        gsfl_fixed_share_of_fixable=share("fixed", fixable),
+        gsfl_fixed_share_of_fixable=(truth["fixed"] - truth.get("fixed_on_background", 0)) / fixable
+        if truth and fixable else None,
         stopped_gate1=share("wrong_not_candidate", wrong),
         stopped_gate2=share("wrong_low_similarity", wrong),
         stopped_gate3=share("wrong_small_margin", wrong),
@@ -277,7 +295,6 @@ def run_bench(
     scene and geometry, then each (seed, mode)'s scene and priors, then the cells. `ray` runs every phase's tasks
     as Ray tasks (`sadgs batch --ray`); a task that fails is retried, then reported, and the tasks that need it
     are skipped; the others go on."""
-    import functools
 
     from sadgs.errors import SadgsError
     from sadgs.io import write_json, write_text
@@ -405,8 +422,9 @@ class BenchCommand:
     bleeding, inconsistency, merge, split, swap, leakage, missed, spurious, reentry, all. None: the spec's own noise."""
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     """Variants to run: per-view targets, SAD only, SAD+GSFL, SAD+GSFL absolute ∇D, SAD+GSFL relative ∇D/D,
-    SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA (distilled), and lift, lift+GSFL, lift+GSFL w/o gate 1
-    (the lifted field)."""
+    SAD+GSFL w/o gate 1 (2, 3), SAD+GSFL w/o anchor EMA, SAD+GSFL adaptive (distilled), and lift, lift+GSFL,
+    lift+GSFL w/o gate 1, lift+GSFL adaptive (the lifted field); each adaptive one also `w/o relative gate 1`,
+    `w/o pair margin`, `w/o background`."""
     preset: PresetName = "demo"
     """Starting values of every run: `demo` (small and fast, deterministic), `offline` or `paper` (see `sadgs run --help`)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)

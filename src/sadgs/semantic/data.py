@@ -45,6 +45,11 @@ class TrainingView:
     true_ids: np.ndarray | None
     """(P,) ground-truth instance ids at those pixels, when the scene has ground truth."""
 
+    @property
+    def focal(self) -> float:
+        """The focal length in pixels (geometric mean of fx and fy)."""
+        return float(np.sqrt(self.camera.K[0, 0] * self.camera.K[1, 1]))
+
 
 def background_target(encoder, phrases: list[str]) -> np.ndarray:
     """(D,) normalised mean embedding of `phrases`: what the background term pulls the tracker's background to

@@ -14,7 +14,8 @@ exactly as a distilled one, and a query over N Gaussians costs K + 1 numbers per
 GSFL as rounds (the paper's Algorithm 1 on this field): in round r each training view renders π, each
 foreground pixel gets the paper's consistency C (the rendered Σ π_k a_k against its tracked label's anchor,
 times the same geometric term), the three gates relabel M → M' (from the tracker's M every round), and the
-votes are recomputed from M'. τ_conf ramps from `tau_conf_start` to `tau_conf_end` over the rounds. The
+votes are recomputed from M' (a pixel the adaptive gates relabel to background votes for the background
+row). τ_conf ramps from `tau_conf_start` to `tau_conf_end` over the rounds. The
 anchor EMA keeps distilled features and the anchors aligned while both move; a lifted field is a mixture of
 the fixed anchors, so the EMA has no counterpart here and is not run.
 
@@ -39,14 +40,7 @@ from sadgs.config import SemanticConfig, to_dict
 from sadgs.errors import input_error
 from sadgs.io import atomic_path, read_json, write_json, write_text
 from sadgs.semantic.data import SemanticData, TrainingView, background_vector
-from sadgs.semantic.gsfl import (
-    GSFLRow,
-    anchor_similarity,
-    consistency_score,
-    depth_edge,
-    geometric_lambda,
-    refine_labels,
-)
+from sadgs.semantic.gsfl import BackgroundTarget, GSFLRow, anchor_similarity, relabel_view
 from sadgs.semantic.head import AnchorMixture, save_head
 from sadgs.semantic.truth import TruthReport, count_truth
 from sadgs.semantic.state import CHECKPOINT_VERSION
@@ -143,15 +137,17 @@ class LiftState:
 
     @torch.no_grad()
     def relabel(self, view: TrainingView, tau: float):
-        """Algorithm 1 on one view's Ω with the current field: (M' on Ω, the refinement, mean C)."""
+        """GSFL's gates on one view's Ω with the current field: (M' on Ω, the refinement, mean C). The adaptive
+        gates' background target is the background's row, its spread that of the tracker's background pixels."""
         cfg = self.scfg.gsfl
         rendered, depth = self.data.render(view, self.pi, self.empty)
         projected = rendered[view.foreground] @ self.vectors
-        similarity = anchor_similarity(projected, self.vectors[: self.n_objects])
-        edge = depth_edge(depth, cfg.depth_term).reshape(-1)[view.foreground]
-        score = consistency_score(similarity, view.labels, edge, geometric_lambda(cfg))
-        refinement = refine_labels(similarity, view.labels, score, tau_conf=tau, tau_acc=cfg.tau_acc, margin=cfg.margin,
-                                   gate1=cfg.gate1, gate2=cfg.gate2, gate3=cfg.gate3)
+        background = None
+        if view.background.numel():
+            own = anchor_similarity(rendered[view.background] @ self.vectors, self.vectors[self.n_objects:])[:, 0]
+            background = BackgroundTarget(self.vectors[self.n_objects], own)
+        refinement, score = relabel_view(cfg, tau, projected, view.labels, depth, view.foreground,
+                                         self.vectors[: self.n_objects], view.focal, background)
         return refinement.labels, refinement, float(score.mean()) if score.numel() else float("nan")
 
     def iteration(self) -> None:

@@ -26,7 +26,8 @@ def final_truth_pass(data: SemanticData, state: TrainingState, feedback: GeoSema
     report = TruthReport()
     for view in data.views:
         rendered, depth = data.render(view, state.features)
-        result = feedback.refine(state.head(rendered[view.foreground]), view.labels, depth, view.foreground, last)
+        result = feedback.refine(state.head(rendered[view.foreground]), view.labels, depth, view.foreground, last,
+                                 view.focal, state.sampled_background(view, rendered))
         report.frames[view.camera.name] = count_truth(
             view.labels.cpu().numpy(), result.labels.cpu().numpy(), view.true_ids, data.instance_of_label, result.refinement
         )

@@ -47,6 +47,12 @@ def run_semantic(
     if semantic.gsfl.rounds < 0 or semantic.lift_objects < 1:
         raise SadgsError(f"--semantic.gsfl.rounds {semantic.gsfl.rounds} must be >= 0 and --semantic.lift-objects "
                          f"{semantic.lift_objects} >= 1")
+    if semantic.gsfl.adaptive_without and semantic.gsfl.gates != "adaptive":
+        raise SadgsError(f"--semantic.gsfl.adaptive-without {' '.join(semantic.gsfl.adaptive_without)} applies to "
+                         "--semantic.gsfl.gates adaptive only; add that, or drop --semantic.gsfl.adaptive-without")
+    if not 0 < semantic.gsfl.silhouette_angle < 90:
+        raise SadgsError(f"--semantic.gsfl.silhouette-angle must be between 0 and 90 degrees, got "
+                         f"{semantic.gsfl.silhouette_angle}")
     if not 0 < semantic.gsfl.anchor_every_fraction <= 1:
         raise SadgsError(f"--semantic.gsfl.anchor-every-fraction must be in (0, 1], got {semantic.gsfl.anchor_every_fraction}")
     run = RunFolder(run_dir)

@@ -55,7 +55,8 @@ class TrainingState:
             ]
         )
         self.feedback = (
-            GeoSemanticFeedback(scfg.gsfl, scfg.iterations, data.initial_anchors, data.instance_of_label) if gsfl_on else None
+            GeoSemanticFeedback(scfg.gsfl, scfg.iterations, data.initial_anchors, data.instance_of_label,
+                                data.background_target) if gsfl_on else None
         )
         self.rng = np.random.default_rng(scfg.seed)
         self.order: list[int] = []
@@ -82,22 +83,35 @@ class TrainingState:
         view = data.views[view_index]
         rendered, depth = data.render(view, self.features)
         projected = self.head(rendered[view.foreground])
+        projected_bg = self.sampled_background(view, rendered)
         if self.feedback is not None:
-            targets = self.feedback(self.step, view_index, projected, view.labels, depth, view.foreground, view.true_ids).targets
+            feedback = self.feedback(self.step, view_index, projected, view.labels, depth, view.foreground,
+                                     view.true_ids, view.focal, projected_bg)
+            projected, targets = projected[feedback.kept], feedback.targets[feedback.kept]
         elif data.per_view_targets is not None:
             targets = data.per_view_targets[view_index][view.labels]
         else:
             targets = data.initial_anchors[view.labels]
         loss = sad_loss(projected, targets)
-        if data.background_target is not None and view.background.numel():
-            pick = torch.randint(view.background.numel(), (scfg.background_samples,), device=data.device)
-            projected_bg = self.head(rendered[view.background[pick]])
+        if data.background_target is not None and projected_bg is not None:
             loss = loss + scfg.background_weight * sad_loss(projected_bg, data.background_target.expand_as(projected_bg))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.loss_rows.append(LossRow(self.step, view_index, float(loss.detach())))
         self.step += 1
+
+    def sampled_background(self, view, rendered: torch.Tensor) -> torch.Tensor | None:
+        """φ(F) at `background_samples` of the view's tracker-background pixels, drawn uniformly with replacement
+        (an unbiased mean at a fixed cost): the background term's pixels (with gradient) and the adaptive gates'
+        background statistic. None when neither is on or the view has no background pixel."""
+        for_loss = self.data.background_target is not None
+        for_gates = self.feedback is not None and self.feedback.wants_background
+        if not (for_loss or for_gates) or not view.background.numel():
+            return None
+        pick = torch.randint(view.background.numel(), (self.scfg.background_samples,), device=self.data.device)
+        with torch.set_grad_enabled(for_loss and torch.is_grad_enabled()):
+            return self.head(rendered[view.background[pick]])
 
     def postfix(self) -> dict[str, str]:
         shown = {"loss": f"{self.loss_rows[-1].loss:.4f}"}

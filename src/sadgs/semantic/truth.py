@@ -5,8 +5,9 @@ and `DATA/ground_truth/tracks.json` (`sadgs synth`: {"tracks": {id: {"object_id"
 to those objects. Over the foreground pixels Ω that the
 tracker gives to an anchored track, a pixel is *right* when its track's instance is the true one and
 *wrong* otherwise; GSFL *fixed* a wrong pixel when the refined label's instance is the true one, and
-*broke* a right pixel when the refined label's is not. Tracker pixels on true background are wrong and
-cannot be fixed (GSFL relabels only to another object); they are counted as `wrong_on_background`.
+*broke* a right pixel when the refined label's instance is not. A refined label K (the number of anchors)
+is background: it fixes a wrong pixel on true background and breaks a right one. Tracker pixels on true
+background are also counted as `wrong_on_background`: only the adaptive gates' background target can fix them.
 Where a wrong pixel was stopped: `wrong_not_candidate` (C ≥ τ_conf, Gate 1), and among the candidates
 `wrong_low_similarity` (s_k* < τ_acc, Gate 2's test) and `wrong_small_margin` (s_k* − s_(2) < δ, Gate 3's
 test); the last two may overlap and are counted whether or not the gate is enabled.
@@ -91,6 +92,8 @@ class TruthCounts:
     wrong: int = 0
     wrong_on_background: int = 0
     fixed: int = 0
+    fixed_on_background: int = 0
+    """Wrong pixels on true background relabelled to background (the adaptive gates' background target)."""
     broken: int = 0
     wrong_not_candidate: int = 0
     wrong_low_similarity: int = 0
@@ -114,10 +117,11 @@ def count_truth(
     instance_of_label: np.ndarray,
     refinement: Optional[GateTests] = None,
 ) -> TruthCounts:
-    """Counts over P foreground pixels: tracker/refined labels are anchor indices, true_ids instances;
-    with the refinement's gate tests, also which gate test stopped the wrong pixels."""
-    tracker_instance = instance_of_label[tracker]
-    refined_instance = instance_of_label[refined]
+    """Counts over P foreground pixels: tracker/refined labels are anchor indices (a refined K = background),
+    true_ids instances; with the refinement's gate tests, also which gate test stopped the wrong pixels."""
+    with_background = np.append(instance_of_label, 0)
+    tracker_instance = with_background[tracker]
+    refined_instance = with_background[refined]
     right = tracker_instance == true_ids
     wrong = ~right
     counts = TruthCounts(
@@ -125,6 +129,7 @@ def count_truth(
         wrong=int(wrong.sum()),
         wrong_on_background=int((wrong & (true_ids == 0)).sum()),
         fixed=int((wrong & (refined_instance == true_ids)).sum()),
+        fixed_on_background=int((wrong & (true_ids == 0) & (refined_instance == 0)).sum()),
         broken=int((right & (refined_instance != true_ids)).sum()),
     )
     if refinement is not None:
