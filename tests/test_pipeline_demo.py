@@ -16,7 +16,8 @@ import yaml
 
 from sadgs.config import demo_preset
 from sadgs.errors import SadgsError
-from sadgs.pipeline.bench import bench_table, run_bench, variant_folder
+from sadgs.pipeline.bench import run_bench, variant_folder
+from sadgs.pipeline.bench_results import bench_table
 from sadgs.pipeline.demo import run_demo
 from sadgs.runs import RunFolder
 

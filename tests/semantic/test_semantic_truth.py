@@ -21,7 +21,7 @@ def test_fixed_and_broken_counts():
     report = TruthReport({"a": c, "b": c})
     total = report.as_dict()["total"]
     assert total["fixed"] == 4 and total["fixed_fraction"] == 4 / 6 and total["broken_fraction"] == 2 / 6
-    assert report.csv().splitlines()[-1] == "total,6,6,2,4,2,0,0,0"
+    assert report.csv().splitlines()[-1] == "total,6,6,2,4,0,2,0,0,0"
 
 
 def test_track_instances_from_a_mapping(tmp_path):

@@ -18,6 +18,7 @@ stage's ground-truth pass (GSFL variants only). Rerunning resumes: complete cell
 Each run folder is a task of `sadgs batch`'s runner (`pipeline.runner.run_tasks`), in three phases: the seeds'
 scenes and geometry, the failure scenes and their priors, the cells; `--ray` spreads each phase over Ray tasks.
 What a task printed goes to `<its folder>.log` beside it (e.g. DIR/seed_0.log, .../variants/sad_only.log).
+The variants are `bench_variants`; a cell's numbers, the tables and the figure `bench_results`.
 """
 
 from __future__ import annotations
@@ -28,9 +29,8 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Optional, Sequence
+from typing import Annotated, Any, Literal, Optional, Sequence
 
-import numpy as np
 import tyro
 
 from sadgs.config import (
@@ -44,65 +44,15 @@ from sadgs.config import (
     preset,
     with_sections,
 )
+from sadgs.pipeline.bench_results import bench_table, cell_numbers, plot_bench
+from sadgs.pipeline.bench_variants import DEFAULT_VARIANTS, VARIANTS
 from sadgs.runs import RunFolder
 from sadgs.synthetic.spec import FAILURE_MODES
 
 
-def _gsfl(scfg: SemanticConfig, targets: str = "anchor", method: str = "distill", **changes: Any) -> SemanticConfig:
-    return dataclasses.replace(scfg, method=method, targets=targets, gsfl=dataclasses.replace(scfg.gsfl, **changes))
-
-
-VARIANTS: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {
-    "per-view targets": lambda s: _gsfl(s, "per-view", enabled=False),
-    "SAD only": lambda s: _gsfl(s, enabled=False),
-    "SAD+GSFL": lambda s: _gsfl(s, enabled=True),
-    "SAD+GSFL absolute ∇D": lambda s: _gsfl(s, enabled=True, depth_term="absolute"),
-    "SAD+GSFL relative ∇D/D": lambda s: _gsfl(s, enabled=True, depth_term="relative"),
-    "SAD+GSFL w/o gate 1": lambda s: _gsfl(s, enabled=True, gate1=False),
-    "SAD+GSFL w/o gate 2": lambda s: _gsfl(s, enabled=True, gate2=False),
-    "SAD+GSFL w/o gate 3": lambda s: _gsfl(s, enabled=True, gate3=False),
-    "SAD+GSFL w/o anchor EMA": lambda s: _gsfl(s, enabled=True, anchor_ema=False),
-    "lift": lambda s: _gsfl(s, method="lift", enabled=False),
-    "lift+GSFL": lambda s: _gsfl(s, method="lift", enabled=True),
-    "lift+GSFL w/o gate 1": lambda s: _gsfl(s, method="lift", enabled=True, gate1=False),
-}
-"""Benchmark variant → how it changes the semantic config (geometry and priors are shared): `per-view`, `SAD`
-variants distil (`--semantic.method distill`), `lift` variants lift the anchors in closed form with GSFL as
-rounds. `SAD+GSFL` and the ablations keep the configured geometric term (`--semantic.gsfl.depth-term`); the two
-named ones set it. `adaptive` variants use `--semantic.gsfl.gates adaptive`, `w/o <part>` without that part."""
-
-
-def _adaptive_variants() -> dict[str, Callable[[SemanticConfig], SemanticConfig]]:
-    """`<method> adaptive` and, per part, `<method> adaptive w/o <part>` for both methods."""
-    parts = {"relative gate 1": "relative-gate1", "pair margin": "pair-margin", "background": "background"}
-    variants: dict[str, Callable[[SemanticConfig], SemanticConfig]] = {}
-    for method, name in (("distill", "SAD+GSFL"), ("lift", "lift+GSFL")):
-        variants[f"{name} adaptive"] = functools.partial(_gsfl, method=method, enabled=True, gates="adaptive")
-        for part, flag in parts.items():
-            variants[f"{name} adaptive w/o {part}"] = functools.partial(
-                _gsfl, method=method, enabled=True, gates="adaptive", adaptive_without=(flag,))
-    return variants
-
-
-VARIANTS.update(_adaptive_variants())
-
-DEFAULT_VARIANTS = ("per-view targets", "SAD only", "SAD+GSFL", "SAD+GSFL w/o gate 1", "SAD+GSFL w/o gate 2",
-                    "SAD+GSFL w/o gate 3")
 FAILURE_CHOICES = FAILURE_MODES + ("all",)
 SPEC_NOISE = "spec"
 """The mode name of cells made with the spec's own noise (no --failures)."""
-
-METRICS = (("miou", "mIoU (%)"), ("loc_acc", "loc. acc. (%)"), ("gsfl_fixed_share", "GSFL fixed (% of wrong)"),
-           ("gsfl_broken_share", "GSFL broke (% of right)"), ("gsfl_fixed_share_of_fixable", "fixed (% of wrong on objects)"),
-           ("stopped_gate1", "wrong: C ≥ τ_conf (%)"), ("stopped_gate2", "wrong: s* < τ_acc (%)"),
-           ("stopped_gate3", "wrong: margin < δ (%)"), ("wrong_on_background", "wrong on background (%)"),
-           ("label_error_before", "tracker-label error (%)"), ("label_error_after", "after GSFL (%)"))
-"""bench.json's per-cell numbers and their table headings. The `stopped_*` shares are of the tracker's wrong pixels
-in GSFL's final pass: not a candidate (Gate 1), candidate with s_k* < τ_acc (Gate 2's test), candidate with
-s_k* − s_(2) < δ (Gate 3's test; the last two overlap and are counted whether or not the gate is on);
-`wrong_on_background`: wrong pixels on true background, which only the adaptive gates' background target can fix
-(the paper's relabel only to an anchor)."""
-
 
 def variant_slug(name: str) -> str:
     slug = "".join(c if c.isalnum() else "_" for c in name.lower().replace("∇", "grad")).strip("_")
@@ -162,101 +112,6 @@ def failure_run(base: RunFolder, mode: str, spec_path: Optional[Path], seed: int
             record.output(scene_dir / "synth.json")
             record.metrics.update(wanted, wrong_foreground_fraction=summary["wrong_foreground_fraction"])
     return scene_dir, labels, run
-
-
-def _mean_std(values: Sequence[Optional[float]]) -> tuple[Optional[float], Optional[float], int]:
-    """Mean and sample standard deviation (ddof = 1; 0 for one seed) over the seeds that have the value."""
-    present = [float(v) for v in values if v is not None]
-    if not present:
-        return None, None, 0
-    return float(np.mean(present)), float(np.std(present, ddof=1)) if len(present) > 1 else 0.0, len(present)
-
-
-def cell_numbers(run: RunFolder) -> dict[str, Optional[float]]:
-    """One cell's numbers (`METRICS`) from its report and GSFL's ground-truth counts."""
-    from sadgs.pipeline.report import report_numbers
-
-    sem = report_numbers(run)["semantic"]
-    truth = sem.get("gsfl_truth")
-    numbers: dict[str, Optional[float]] = {"miou": sem["miou"], "loc_acc": sem["loc_acc"],
-                                           "label_error_before": sem["tracker_label_error_before"],
-                                           "label_error_after": sem["tracker_label_error_after"]}
-    wrong = truth["wrong"] if truth else 0
-    fixable = wrong - truth["wrong_on_background"] if truth else 0
-
-    def share(count: str, of: int) -> Optional[float]:
-        return truth[count] / of if truth and of else None
-
-    numbers.update(
-        gsfl_fixed_share=share("fixed", wrong),
-        gsfl_broken_share=share("broken", truth["right"]) if truth else None,
-        gsfl_fixed_share_of_fixable=(truth["fixed"] - truth.get("fixed_on_background", 0)) / fixable
-        if truth and fixable else None,
-        stopped_gate1=share("wrong_not_candidate", wrong),
-        stopped_gate2=share("wrong_low_similarity", wrong),
-        stopped_gate3=share("wrong_small_margin", wrong),
-        wrong_on_background=share("wrong_on_background", wrong),
-    )
-    return numbers
-
-
-def bench_table(per_seed: dict[str, dict[str, dict[str, Optional[float]]]], variants: Sequence[str],
-                metrics: Sequence[tuple[str, str]] = METRICS) -> tuple[str, dict]:
-    """Markdown table and JSON summary (mean, std, seeds, per_seed) over seeds per variant and metric."""
-    summary: dict[str, dict[str, Any]] = {}
-    rows = []
-    for name in variants:
-        summary[name] = {}
-        cells = [name]
-        for key, _ in metrics:
-            values = {seed: per_seed[seed][name][key] for seed in per_seed if name in per_seed[seed]}
-            mean, std, n = _mean_std(list(values.values()))
-            summary[name][key] = {"mean": mean, "std": std, "seeds": n, "per_seed": values}
-            cells.append("–" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}")
-        rows.append(cells)
-    header = ["variant"] + [label for _, label in metrics]
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n", summary
-
-
-def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequence[str]) -> None:
-    """Per failure mode: mIoU and localization per variant, and GSFL's fixed / broken shares (mean ± std over seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sadgs.io import write_figure
-
-    modes = list(summary)
-    fig, axes = plt.subplots(len(modes), 2, figsize=(16, 4.2 * len(modes)), squeeze=False)
-    y = np.arange(len(variants))
-    for row, mode in enumerate(modes):
-        cells = summary[mode]
-
-        def bars(ax, keys: Sequence[tuple[str, str, str]], title: str) -> None:
-            height = 0.8 / len(keys)
-            for i, (key, label, colour) in enumerate(keys):
-                mean = [100 * (cells[v][key]["mean"] or 0.0) for v in variants]
-                std = [100 * (cells[v][key]["std"] or 0.0) for v in variants]
-                rows = y + (i - (len(keys) - 1) / 2) * height
-                ax.barh(rows, mean, height, xerr=std, label=label, color=colour, capsize=3)
-                for row_y, value, err, present in zip(rows, mean, std, (cells[v][key]["mean"] is not None for v in variants)):
-                    if present:
-                        ax.text(value + err, row_y, f"  {value:.2f}" if value < 1 else f"  {value:.1f}", va="center", fontsize=9)
-            ax.set_yticks(y, variants, fontsize=11)
-            ax.invert_yaxis()
-            seeds = max(cells[v][key]["seeds"] for v in variants for key, _, _ in keys)
-            ax.set_title(f"{mode}: {title}, {seeds} seed{'s' if seeds != 1 else ''}", fontsize=13)
-            ax.grid(axis="x", alpha=0.3)
-            ax.legend(fontsize=10, loc="lower right")
-
-        bars(axes[row, 0], [("miou", "mIoU", "#1f77b4"), ("loc_acc", "localization", "#9ecae1")], "held-out LERF-OVS (%)")
-        bars(axes[row, 1], [("gsfl_fixed_share", "fixed (% of wrong pixels)", "#2ca02c"),
-                            ("gsfl_broken_share", "broken (% of right pixels)", "#d62728")], "GSFL vs ground truth (%)")
-    fig.tight_layout()
-    write_figure(path, fig, dpi=100)
 
 
 def _log(root: Path) -> Path:
