@@ -172,37 +172,34 @@ def test_cli_overrides_and_errors(tiny_scene: Path, tmp_path: Path, capsys: pyte
     assert "made with --preset demo, not paper" in capsys.readouterr().err
 
 
-def test_ctrl_c_writes_a_checkpoint_exits_130_and_resumes(tiny_scene: Path, tmp_path: Path,
-                                                         monkeypatch: pytest.MonkeyPatch):
-    import os
-    import signal
+def test_ctrl_c_inside_an_iteration_checkpoints_exits_130_and_resumes_to_the_uninterrupted_result(
+        tiny_scene: Path, tmp_path: Path):
+    """A real SIGINT lands while iteration 3 renders its view: `sadgs geometry` finishes that iteration, writes
+    its checkpoint, marks the stage interrupted and exits 130; rerun without --resume it refuses to overwrite;
+    with --resume it ends with the splat of an uninterrupted run, byte for byte."""
+    import subprocess
+    import sys
 
-    from sadgs.cli import main
+    sadgs = str(Path(sys.executable).parent / "sadgs")
+    flags = ["--geometry.iterations", "6", "--runtime.backend", "torch", "--data.test-every", "5"]
+    reference, out = tmp_path / "reference", tmp_path / "ctrl_c"
+    straight = subprocess.run([sadgs, "geometry", str(tiny_scene), "--out", str(reference), *flags],
+                              capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr[-2000:]
 
-    original = GeometryTrainer.train_step
-
-    def step_then_press_ctrl_c(self: GeometryTrainer):
-        result = original(self)
-        if self.step == 3:
-            os.kill(os.getpid(), signal.SIGINT)  # the handler defers it to the end of the iteration
-        return result
-
-    monkeypatch.setattr(GeometryTrainer, "train_step", step_then_press_ctrl_c)
-    out = tmp_path / "ctrl_c"
-    args = ["geometry", str(tiny_scene), "--out", str(out), "--geometry.iterations", "6", "--runtime.backend", "torch",
-            "--data.test-every", "5"]
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    assert exc.value.code == 130
+    driver = Path(__file__).parents[1] / "helpers" / "interrupt_in_render.py"
+    args = ["geometry", str(tiny_scene), "--out", str(out), *flags]
+    pressed = subprocess.run([sys.executable, str(driver), "geometry", "3", *args], capture_output=True, text=True,
+                             timeout=600)
+    assert pressed.returncode == 130, pressed.stderr[-2000:]
     assert RunFolder(out).stage_status("geometry") == "interrupted"
-    assert torch.load(out / "geometry" / "checkpoint.pt", weights_only=True)["step"] == 3
+    assert torch.load(out / "geometry" / "checkpoint.pt", weights_only=True)["step"] == 4
 
-    with pytest.raises(SystemExit) as exc:
-        main(args)  # without --resume: refuses to overwrite the unfinished run
-    assert exc.value.code == 2
+    again = subprocess.run([sadgs, *args], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 2 and "--resume" in again.stderr, again.stderr[-2000:]
 
-    monkeypatch.setattr(GeometryTrainer, "train_step", original)
-    with pytest.raises(SystemExit) as exc:
-        main(args + ["--resume"])
-    assert exc.value.code == 0
+    resumed = subprocess.run([sadgs, *args, "--resume"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert RunFolder(out).is_complete("geometry")
+    ply = Path("geometry") / "point_cloud.ply"
+    assert (out / ply).read_bytes() == (reference / ply).read_bytes()

@@ -114,8 +114,8 @@ def test_ctrl_c_inside_an_iteration_then_resume_gives_the_uninterrupted_outputs(
     straight = subprocess.run([SADGS, "semantic", str(reference), *TINY_FLAGS], capture_output=True, text=True, timeout=600)
     assert straight.returncode == 0, straight.stderr[-2000:]
 
-    driver = Path(__file__).with_name("interrupt_in_iteration.py")
-    pressed = subprocess.run([sys.executable, str(driver), "19", "semantic", str(tiny_run), *TINY_FLAGS],
+    driver = Path(__file__).parents[1] / "helpers" / "interrupt_in_render.py"
+    pressed = subprocess.run([sys.executable, str(driver), "semantic", "19", "semantic", str(tiny_run), *TINY_FLAGS],
                              capture_output=True, text=True, timeout=600)
     assert pressed.returncode == 130, pressed.stderr[-2000:]
     said = pressed.stdout + pressed.stderr
