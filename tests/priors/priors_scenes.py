@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import socket
 from pathlib import Path
 
 import numpy as np
+from helpers import scene_builders
 from PIL import Image
-
-_spec = importlib.util.spec_from_file_location("priors_scene_builders", Path(__file__).parents[1] / "scene" / "scene_builders.py")
-scene_builders = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(scene_builders)
 
 BOXES = {3: (0.1, 0.1, 0.5, 0.6), 8: (0.6, 0.5, 0.9, 0.9)}
 """Track id → box (fractions of the image) of the small scene's two objects."""

@@ -60,18 +60,14 @@ def test_random_sam2_video_predictor_propagates_three_frames(tiny_sam2_checkpoin
 
 def test_stage_tracks_a_small_scene_with_random_sam2(tiny_sam2_checkpoint, tmp_path):
     """The stage's SAM2 path end to end: detection every 5 frames, propagation, compact ids per camera."""
-    import importlib.util
-    from pathlib import Path
+    from helpers.scene_builders import pinhole_colmap_scene
 
     from sadgs.config import DataConfig
     from sadgs.priors.masks import parse_mask_spec
     from sadgs.priors.stage import tracked_masks
     from sadgs.scene import load_scene
 
-    spec_ = importlib.util.spec_from_file_location("sam2_scene_builders", Path(__file__).parents[1] / "scene" / "scene_builders.py")
-    builders = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(builders)
-    root = builders.pinhole_colmap_scene(tmp_path / "scene", n=7, size=(48, 32))
+    root = pinhole_colmap_scene(tmp_path / "scene", n=7, size=(48, 32))
     cameras = load_scene(root, DataConfig(test_every=0)).cameras
     cfg = PriorsConfig(**PERMISSIVE, sam2_image_size=SIZE, masks=f"sam2:{tiny_sam2_checkpoint}")
     maps, mapping, order, stats = tracked_masks(cameras, parse_mask_spec(cfg.masks), cfg, tmp_path, torch.device("cpu"))

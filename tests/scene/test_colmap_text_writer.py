@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
-from synth_fixtures import small_scene
+from helpers.synth_fixtures import small_scene
 
 from sadgs.scene.colmap_text import rotation_to_quaternion, write_colmap_text
 from sadgs.synthetic.geometry import rotation_xyz

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from scene_builders import pinhole_colmap_scene, ring_poses, write_colmap_text, write_images
+from helpers.scene_builders import pinhole_colmap_scene, ring_poses, write_colmap_text, write_images
 
 from sadgs.config import DataConfig
 from sadgs.errors import SadgsError

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 from PIL import Image
-from scene_builders import pinhole_colmap_scene, ring_poses, write_colmap_text
+from helpers.scene_builders import pinhole_colmap_scene, ring_poses, write_colmap_text
 
 from sadgs.config import DataConfig
 from sadgs.errors import SadgsError

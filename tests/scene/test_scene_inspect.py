@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from scene_builders import pinhole_colmap_scene
+from helpers.scene_builders import pinhole_colmap_scene
 
 from sadgs.cli import main
 

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from scene_builders import ring_poses, write_images, write_llff
+from helpers.scene_builders import ring_poses, write_images, write_llff
 
 from sadgs.config import DataConfig
 from sadgs.errors import SadgsError

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from scene_builders import opengl_c2w, ring_poses, write_images, write_transforms
+from helpers.scene_builders import opengl_c2w, ring_poses, write_images, write_transforms
 
 from sadgs.config import DataConfig
 from sadgs.errors import SadgsError

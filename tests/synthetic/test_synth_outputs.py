@@ -12,7 +12,7 @@ import yaml
 from PIL import Image, ImageDraw
 from scipy import ndimage
 
-from synth_fixtures import small_scene, small_spec, small_spec_dict, tree_hashes
+from helpers.synth_fixtures import small_scene, small_spec, small_spec_dict, tree_hashes
 
 from sadgs.errors import SadgsError
 from sadgs.priors.formats import read_track_mask

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 from scipy import ndimage
-from synth_fixtures import small_scene, small_spec
+from helpers.synth_fixtures import small_scene, small_spec
 
 from sadgs.priors.formats import read_descriptions, read_track_mask
 from sadgs.synthetic.tracker_noise import simulate_tracker

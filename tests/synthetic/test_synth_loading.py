@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
-from synth_fixtures import small_scene
+from helpers.synth_fixtures import small_scene
 
 from sadgs.config import DataConfig
 from sadgs.evaluation.labels import read_lerf_labels

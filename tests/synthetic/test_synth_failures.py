@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from synth_fixtures import small_scene
+from helpers.synth_fixtures import small_scene
 
 from sadgs.priors.formats import read_track_mask
 from sadgs.synthetic.spec import FAILURE_MODES, only_failures
@@ -149,7 +149,7 @@ def test_a_new_mode_leaves_the_others_unchanged(truth):
 
 
 def test_bad_rates_are_one_line_spec_errors():
-    from synth_fixtures import small_spec_dict
+    from helpers.synth_fixtures import small_spec_dict
 
     from sadgs.synthetic.spec import spec_from_dict
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synth_fixtures import small_scene
+from helpers.synth_fixtures import small_scene
 
 from sadgs.priors.formats import read_track_mask
 from sadgs.synthetic.geometry import Primitive, bound_radius_of, build_primitives, cast_rays, rotation_xyz
