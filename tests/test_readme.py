@@ -63,3 +63,9 @@ def test_the_link_check_finds_a_missing_file_and_a_missing_heading(tmp_path):
     (tmp_path / "other.md").write_text("# Other page\n\n## Its part\n")
     page.write_text("[a](other.md) [b](other.md#its-part) [c](missing.md) [d](other.md#nowhere) [e](https://x.org)\n")
     assert broken_links(page, tmp_path) == ["page.md: missing.md", "page.md: other.md#nowhere (no such heading)"]
+
+
+def test_the_benchmarks_readme_lists_every_benchmark():
+    listed = (REPO / "benchmarks" / "README.md").read_text()
+    missing = [p.name for p in sorted((REPO / "benchmarks").glob("*.py")) if f"`{p.name}`" not in listed]
+    assert not missing, f"benchmarks/README.md does not list {missing}"

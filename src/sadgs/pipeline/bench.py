@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Sequence
@@ -44,15 +45,14 @@ from sadgs.config import (
     preset,
     with_sections,
 )
-from sadgs.pipeline.bench_results import bench_table, cell_numbers, plot_bench
+from sadgs.pipeline.bench_results import SPEC_NOISE, bench_markdown, bench_table, cell_numbers, plot_bench
 from sadgs.pipeline.bench_variants import DEFAULT_VARIANTS, VARIANTS
+from sadgs.provenance import command_line, machine, source_commit
 from sadgs.runs import RunFolder
 from sadgs.synthetic.spec import FAILURE_MODES
 
 
 FAILURE_CHOICES = FAILURE_MODES + ("all",)
-SPEC_NOISE = "spec"
-"""The mode name of cells made with the spec's own noise (no --failures)."""
 
 def variant_slug(name: str) -> str:
     slug = "".join(c if c.isalnum() else "_" for c in name.lower().replace("∇", "grad")).strip("_")
@@ -158,6 +158,7 @@ def run_bench(
     from sadgs.pipeline.demo import demo_config, ensure_scene, scene_paths
     from sadgs.synthetic import load_spec
 
+    started, machine_start = time.perf_counter(), machine()
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SadgsError(f"unknown variant {unknown[0]!r} (variants: {', '.join(VARIANTS)})")
@@ -235,9 +236,7 @@ def run_bench(
                  if records.get(f"seed {seed}: {mode}: {variant}", {}).get("status") == "complete"}
         if cells:
             per_seed[mode][str(seed)] = cells
-    tables, summary = {}, {}
-    for mode in modes:
-        tables[mode], summary[mode] = bench_table(per_seed[mode], variants)
+    summary = {mode: bench_table(per_seed[mode], variants)[1] for mode in modes}
     depth_terms = {name: VARIANTS[name](cfg.semantic).gsfl.depth_term for name in variants}
     failed = {name: r["error"] for name, r in records.items() if r["status"] != "complete"}
     result = {"protocol": "lerf-ovs", "frames": "test", "seeds": seeds, "spec": str(spec) if spec else "default",
@@ -249,13 +248,11 @@ def run_bench(
               "summary": summary, "per_seed": per_seed, "failed": failed,
               "tasks": {name: {k: r[k] for k in ("status", "error", "attempts", "skipped", "stages", "run")}
                         for name, r in records.items()}}
+    result["provenance"] = {"commit": source_commit(), "command": command_line(), "machine_start": machine_start,
+                            "machine_end": machine(), "seconds": round(time.perf_counter() - started, 1)}
     write_json(out / "bench.json", result)
     plot_bench(out / "bench.png", summary, variants)
-    title = f"# sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n"
-    body = "".join(f"\n## {mode if mode != SPEC_NOISE else 'the spec’s own noise'}\n\n{tables[mode]}" for mode in modes)
-    if failed:
-        body += "\n## Tasks that did not complete\n\n" + "".join(f"- **{n}**: {e}\n" for n, e in failed.items())
-    write_text(out / "bench.md", title + body + "\n![bench](bench.png)\n")
+    write_text(out / "bench.md", bench_markdown(result))
     return result
 
 

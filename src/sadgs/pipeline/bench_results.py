@@ -1,4 +1,6 @@
-"""The numbers of `sadgs bench synthetic`: one cell's, their mean ± std over seeds as a table, and the figure."""
+"""The numbers of `sadgs bench synthetic`: one cell's, their mean ± std over seeds, the markdown (bench.md, and a
+results page with where and how it was measured at the top) and the figure. Everything but a cell's numbers
+reads bench.json only, so a page is regenerated from the JSON."""
 
 from __future__ import annotations
 
@@ -61,20 +63,56 @@ def bench_table(per_seed: dict[str, dict[str, dict[str, Optional[float]]]], vari
                 metrics: Sequence[tuple[str, str]] = METRICS) -> tuple[str, dict]:
     """Markdown table and JSON summary (mean, std, seeds, per_seed) over seeds per variant and metric."""
     summary: dict[str, dict[str, Any]] = {}
-    rows = []
     for name in variants:
         summary[name] = {}
-        cells = [name]
         for key, _ in metrics:
             values = {seed: per_seed[seed][name][key] for seed in per_seed if name in per_seed[seed]}
             mean, std, n = _mean_std(list(values.values()))
             summary[name][key] = {"mean": mean, "std": std, "seeds": n, "per_seed": values}
-            cells.append("–" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}")
-        rows.append(cells)
+    return summary_table(summary, variants, metrics), summary
+
+
+def summary_table(summary: dict[str, dict[str, Any]], variants: Sequence[str],
+                  metrics: Sequence[tuple[str, str]] = METRICS) -> str:
+    """One failure mode's markdown table: a row per variant, `mean ± std` (in %) per metric, – where none."""
     header = ["variant"] + [label for _, label in metrics]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n", summary
+    for name in variants:
+        cells = [summary[name][key] for key, _ in metrics]
+        lines.append("| " + " | ".join([name] + ["–" if c["mean"] is None else f"{100 * c['mean']:.1f} ± {100 * c['std']:.1f}"
+                                               for c in cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+SPEC_NOISE = "spec"
+"""The mode name of cells made with the spec's own noise (no --failures)."""
+
+
+def bench_markdown(result: dict[str, Any], level: int = 1, image: str = "bench.png") -> str:
+    """bench.md from bench.json's content: a heading (at `level`), a table per failure mode, the tasks that failed."""
+    seeds = result["seeds"]
+    hashes = "#" * level
+    text = f"{hashes} sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n"
+    for mode in result["failures"]:
+        heading = mode if mode != SPEC_NOISE else "the spec’s own noise"
+        text += f"\n{hashes}# {heading}\n\n{summary_table(result['summary'][mode], result['variants'])}"
+    if result["failed"]:
+        text += f"\n{hashes}# Tasks that did not complete\n\n" + "".join(f"- **{n}**: {e}\n" for n, e in result["failed"].items())
+    return text + f"\n![bench]({image})\n"
+
+
+def results_page(result: dict[str, Any], title: str, intro: str, image: str) -> str:
+    """A docs/results page: the title, `intro` (what the reader is looking at), the command, commit and machine the
+    bench recorded, then bench.md's tables one heading level down."""
+    made = result.get("provenance")
+    if not made:
+        raise ValueError("bench.json has no provenance (written by an older sadgs bench): rerun the bench command")
+    start, end = made["machine_start"], made["machine_end"]
+    where = (f"at commit {made['commit'] or 'unknown (not a git checkout)'} on {start['cpu']}, {start['cores']} cores, "
+             f"1-minute load {start['load_1min']} at the start and {end['load_1min']} at the end, "
+             f"{made['seconds'] / 60:.0f} minutes in all")
+    return (f"# {title}\n\n{intro.strip()}\n\nWritten by `benchmarks/results_page.py` from the `bench.json` of\n\n"
+            f"    {made['command']}\n\n{where}.\n\n" + bench_markdown(result, level=2, image=image))
 
 
 def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequence[str]) -> None:
