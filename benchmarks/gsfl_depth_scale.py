@@ -28,7 +28,7 @@ from sadgs.gaussians.ply import load_ply
 from sadgs.render import camera_tensors, rasterize
 from sadgs.runs import RunFolder
 from sadgs.scene import load_scene
-from sadgs.semantic.gsfl import depth_edge
+from sadgs.semantic.gates import depth_edge
 from sadgs.semantic.truth import GroundTruth
 
 PAPER_LAMBDA = 0.1

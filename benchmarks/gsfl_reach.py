@@ -26,7 +26,7 @@ from sadgs.config import GSFLConfig
 from sadgs.priors.anchors import load_anchors
 from sadgs.priors.formats import read_track_mask
 from sadgs.runs import RunFolder
-from sadgs.semantic.gsfl import depth_edge
+from sadgs.semantic.gates import depth_edge
 from sadgs.semantic.truth import read_track_instances
 
 SKY_DEPTH = 100.0

@@ -8,16 +8,14 @@ import torch
 from sadgs.config import GSFLConfig
 import io
 
-from sadgs.semantic.gsfl import (
-    AnchorEMA,
-    GeoSemanticFeedback,
-    GSFLSchedule,
+from sadgs.semantic.gates import (
     anchor_similarity,
     consistency_score,
     depth_edge,
     depth_gradient_magnitude,
     refine_labels,
 )
+from sadgs.semantic.gsfl import AnchorEMA, GeoSemanticFeedback, GSFLSchedule
 
 # Three orthonormal anchors in R^3: cos(x, a_k) is simply the k-th coordinate of the unit x.
 ANCHORS = torch.eye(3)

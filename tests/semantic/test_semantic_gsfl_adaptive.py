@@ -17,7 +17,7 @@ from helpers.semantic_tiny_run import make_tiny_run
 from sadgs.config import GSFLConfig, RuntimeConfig, demo_preset
 from sadgs.runs import RunFolder
 from sadgs.runtime import resolve_runtime
-from sadgs.semantic.gsfl import (
+from sadgs.semantic.gates import (
     BackgroundTarget,
     class_spread,
     nearest_other_score,

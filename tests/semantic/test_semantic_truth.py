@@ -35,7 +35,7 @@ def test_track_instances_from_a_mapping(tmp_path):
 def test_which_gate_stopped_the_wrong_pixels():
     import torch
 
-    from sadgs.semantic.gsfl import refine_labels
+    from sadgs.semantic.gates import refine_labels
 
     # 4 wrong pixels (tracker says anchor 0 = instance 10, truth is instance 20 = anchor 1)
     sim = torch.tensor([[0.9, 0.1], [0.0, 0.5], [0.0, 0.62], [0.0, 0.9]])

@@ -40,7 +40,8 @@ from sadgs.config import SemanticConfig, to_dict
 from sadgs.errors import input_error
 from sadgs.io import atomic_path, read_json, write_json, write_text
 from sadgs.semantic.data import SemanticData, TrainingView, background_vector
-from sadgs.semantic.gsfl import BackgroundTarget, GSFLRow, anchor_similarity, relabel_view
+from sadgs.semantic.gates import BackgroundTarget, anchor_similarity, relabel_view
+from sadgs.semantic.gsfl import GSFLRow
 from sadgs.semantic.head import AnchorMixture, save_head
 from sadgs.semantic.truth import TruthReport, count_truth
 from sadgs.semantic.state import CHECKPOINT_VERSION
