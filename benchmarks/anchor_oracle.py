@@ -37,7 +37,7 @@ def main() -> None:
     from sadgs.priors.anchors import load_anchors, unit_vector
     from sadgs.priors.text_encoders import get_text_encoder
     from sadgs.query.relevancy import relevancy
-    from sadgs.runs import RunFolder, text_cache_dir
+    from sadgs.run_folder import RunFolder, text_cache_dir
     from sadgs.scene import load_scene
     from sadgs.semantic.data import background_target
 

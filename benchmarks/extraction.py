@@ -75,7 +75,7 @@ def main() -> None:
     from sadgs.query.extract import mask_weights, select_object
     from sadgs.query.field import SemanticField
     from sadgs.query.relevancy import segment
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
 
     rows = []

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime, start_runtime
 from sadgs.semantic.stage import run_semantic
 

@@ -26,7 +26,7 @@ import torch
 
 from sadgs.gaussians.ply import load_ply
 from sadgs.render import camera_tensors, rasterize
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.scene import load_scene
 from sadgs.semantic.gates import depth_edge
 from sadgs.semantic.truth import GroundTruth

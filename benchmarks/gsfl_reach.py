@@ -25,7 +25,7 @@ import torch
 from sadgs.config import GSFLConfig
 from sadgs.priors.anchors import load_anchors
 from sadgs.priors.formats import read_track_mask
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.semantic.gates import depth_edge
 from sadgs.semantic.truth import read_track_instances
 

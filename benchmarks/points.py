@@ -49,7 +49,7 @@ def _colmap_errors_and_width(sparse: Path) -> tuple[np.ndarray, int]:
 
 def triangulation_figures(data: Path, run_dir: Path, cfg) -> tuple[dict, object, object]:
     from sadgs.geometry.points_stage import image_source, triangulated_points
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.scene import load_scene
 
     scene = load_scene(data, cfg.data)

@@ -42,7 +42,7 @@ def ranks(run: Path) -> dict:
     from sadgs.priors.anchors import load_anchors
     from sadgs.priors.text_encoders import get_text_encoder
     from sadgs.query.relevancy import anchor_similarity_stats, scene_negatives
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     cfg = RunFolder(run).load_config()
     anchors = load_anchors(run / "priors")

@@ -95,7 +95,7 @@ def score(root: Path, only: list[str]) -> None:
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
     from sadgs.evaluation.run_eval import frames_to_cameras, render_label_frames
     from sadgs.query.field import SemanticField
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
 
     torch.set_num_threads(1)

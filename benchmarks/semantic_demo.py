@@ -64,7 +64,7 @@ def clean_scene(demo: Path, out: Path) -> Path:
 
 
 def prepare_run(geometry_run: Path, scene: Path, out: Path, runtime: list[str]) -> None:
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     if out.exists():
         shutil.rmtree(out)
@@ -83,7 +83,7 @@ def score(run: Path, demo: Path, device: str, backend: str) -> dict:
     from sadgs.evaluation.run_eval import camera_at_size
     from sadgs.priors.formats import read_track_mask
     from sadgs.query.field import SemanticField
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
 
     cfg = RunFolder(run).load_config()

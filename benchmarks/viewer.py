@@ -49,7 +49,7 @@ def synthetic_session(n: int, root: Path) -> Any:
     from sadgs.config import demo_preset
     from sadgs.gaussians.model import Gaussians
     from sadgs.query.field import SemanticField
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
     from sadgs.scene.types import Camera
     from sadgs.semantic.head import ProjectionHead
@@ -132,7 +132,7 @@ def browser_figures(run: Path, screenshot: Optional[Path], viewport: tuple[int, 
     from PIL import Image
     from playwright.sync_api import sync_playwright
 
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
     from sadgs.viewer.app import start_viewer
     from sadgs.viewer.session import ViewerSession

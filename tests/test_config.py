@@ -126,7 +126,7 @@ def test_a_run_folder_records_its_format_and_refuses_another(tmp_path):
 
     from sadgs import __version__
     from sadgs.errors import SadgsError
-    from sadgs.runs import RUN_FORMAT, RunFolder
+    from sadgs.run_folder import RUN_FORMAT, RunFolder
 
     run = RunFolder(tmp_path / "run")
     run.save_config(demo_preset())

@@ -7,7 +7,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "sadgs"
 LAYERS = [
-    {"__init__", "config", "errors", "io", "provenance", "runs", "training", "typed"},
+    {"__init__", "config", "errors", "io", "provenance", "run_folder", "training", "typed"},
     {"scene"},
     {"gaussians", "render", "runtime"},
     {"geometry", "priors"},
@@ -19,7 +19,7 @@ LAYERS = [
     {"cli", "doctor", "__main__"},
 ]
 """scene → gaussians/render → geometry/priors → semantic → query → evaluation → (synthetic) → pipeline/viewer → cli, over the
-shared base (config, errors, io, provenance, runs). A module may import its own layer and those below."""
+shared base (config, errors, io, provenance, run_folder). A module may import its own layer and those below."""
 
 
 def layer_of(top: str) -> int:

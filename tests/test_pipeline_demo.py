@@ -19,7 +19,7 @@ from sadgs.errors import SadgsError
 from sadgs.pipeline.bench import run_bench, variant_folder
 from sadgs.pipeline.bench_results import bench_table
 from sadgs.pipeline.demo import run_demo
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 pytestmark = pytest.mark.slow  # end-to-end runs: left out of the fast tier (-m "not slow")
 

@@ -22,7 +22,7 @@ from helpers.pipeline_eval_run import make_semantic_run, write_labels, write_sce
 from sadgs.config import EvaluationConfig, PipelineConfig, RuntimeConfig, demo_preset
 from sadgs.errors import SadgsError
 from sadgs.pipeline.run import check_free_disk, run_pipeline
-from sadgs.runs import RUN_FORMAT, RunFolder
+from sadgs.run_folder import RUN_FORMAT, RunFolder
 from sadgs.runtime import start_runtime
 
 ITERATIONS = 10

@@ -74,7 +74,7 @@ def test_convert_refuses_a_type_it_does_not_know():
 
 
 def _run_folder(tmp_path: Path, edit) -> Path:
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     run = RunFolder(tmp_path / "run")
     run.save_config(demo_preset())

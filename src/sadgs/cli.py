@@ -112,7 +112,7 @@ def parse_command(name: str, cls: type, args: list[str]) -> tuple[Any, Optional[
     returns (run folder, recorded config) when it started from a run."""
     from sadgs.config import preset
     from sadgs.errors import SadgsError
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     typed_preset = _preset_from_argv(args)
     base = preset(typed_preset or _default_preset(cls))
@@ -131,7 +131,7 @@ def parse_command(name: str, cls: type, args: list[str]) -> tuple[Any, Optional[
 def report_overrides(name: str, command: Any, run_path: Path, recorded: PipelineConfig) -> list[str]:
     """Print and record the recorded settings that this command's flags change."""
     from sadgs.config import differences, with_sections
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     changes = differences(recorded, with_sections(recorded, command))
     if changes:
@@ -174,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         code = command.run()
         if started_from is not None and name in REPORTING_COMMANDS:
             from sadgs.pipeline.report import write_run_report
-            from sadgs.runs import RunFolder
+            from sadgs.run_folder import RunFolder
 
             write_run_report(RunFolder(started_from[0]))
     except SadgsError as exc:

@@ -16,7 +16,7 @@ from sadgs.config import SweepConfig, demo_preset
 from sadgs.errors import SadgsError
 from sadgs.evaluation.run_eval import camera_at_size, evaluate_run
 from sadgs.pipeline.report import write_run_report
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 
 @pytest.fixture(scope="module")

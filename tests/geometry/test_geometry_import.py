@@ -25,7 +25,7 @@ from sadgs.geometry.init import gaussians_from_points
 from sadgs.geometry.metrics import psnr, ssim
 from sadgs.geometry.stage import run_geometry
 from sadgs.render import render_gaussians
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import resolve_runtime
 from sadgs.scene import load_image, load_scene
 

@@ -157,7 +157,7 @@ def test_a_capture_without_points_falls_back_to_frustum_samples_and_densifies_un
     them. To stay short the trainer jumps to iteration 190 (a full run grew 5000 → 5370 there, see the
     commit); the refinement averages the gradients it has seen since the start."""
     from sadgs.geometry.trainer import GeometryTrainer
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import resolve_runtime
     from sadgs.scene import load_scene
 

@@ -13,7 +13,7 @@ from sadgs.config import DataConfig, DensifyConfig, GeometryConfig, PipelineConf
 from sadgs.geometry.metrics import psnr
 from sadgs.geometry.stage import run_geometry
 from sadgs.geometry.trainer import GeometryTrainer
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import resolve_runtime
 from sadgs.scene import load_image, load_scene
 

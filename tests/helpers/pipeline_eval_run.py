@@ -18,7 +18,7 @@ from PIL import Image
 
 from sadgs.config import demo_preset
 from sadgs.gaussians.model import Gaussians, rgb_to_sh0
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 W, H, FOCAL, DEPTH = 80, 60, 75.0, 3.0
 CAMERA_X = (-0.15, -0.05, 0.05, 0.15)

@@ -19,7 +19,7 @@ from PIL import Image
 from sadgs.config import AnchorConfig, demo_preset
 from sadgs.gaussians.model import Gaussians, rgb_to_sh0
 from sadgs.priors.formats import write_descriptions, write_track_mask
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 W, H, FOCAL = 32, 24, 30.0
 CAMERA_X = (-0.15, -0.05, 0.05, 0.15)

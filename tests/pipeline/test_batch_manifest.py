@@ -123,7 +123,7 @@ def test_flags_that_cannot_be_honoured_are_refused(scene, tmp_path, capsys, flag
 
 def test_a_run_folder_is_not_a_batch_folder(scene, tmp_path, capsys):
     from sadgs.config import demo_preset
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
 
     RunFolder(tmp_path / "run").save_config(demo_preset())
     path = manifest_file(tmp_path, {"scenes": [{"name": "a", "data": str(scene)}]})

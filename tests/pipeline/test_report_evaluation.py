@@ -10,7 +10,7 @@ from sadgs.evaluation.protocols import FrameScore, ProtocolResult, QueryScore
 from sadgs.evaluation.run_eval import result_markdown
 from sadgs.pipeline.batch_summary import scene_record
 from sadgs.pipeline.report import write_run_report
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 
 def scored_run(root: Path, drop: tuple[str, ...] = ()) -> RunFolder:

@@ -10,7 +10,7 @@ from PIL import Image
 
 from sadgs.config import preset
 from sadgs.pipeline.report import write_run_report
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 
 def test_report_shows_query_figures_full_width(tmp_path: Path) -> None:

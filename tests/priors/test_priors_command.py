@@ -13,7 +13,7 @@ from test_priors_describers import FakeVLM
 
 from sadgs.cli import main
 from sadgs.priors.formats import read_descriptions, read_track_mask, write_descriptions
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 
 def sadgs(*args) -> int:

@@ -15,7 +15,7 @@ from sadgs.cli import main
 from sadgs.config import preset
 from sadgs.gaussians.model import Gaussians
 from sadgs.gaussians.ply import load_ply, save_ply
-from sadgs.runs import RunFolder, query_slug
+from sadgs.run_folder import RunFolder, query_slug
 from sadgs.semantic.head import ProjectionHead, save_head
 
 W, H, FOCAL = 32, 24, 30.0

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from helpers.semantic_tiny_run import make_tiny_run
 
 from sadgs.config import GSFLConfig, RuntimeConfig, demo_preset
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import resolve_runtime
 from sadgs.semantic.gates import (
     BackgroundTarget,

@@ -15,7 +15,7 @@ from helpers.semantic_tiny_run import OBJECTS, make_tiny_run
 
 from sadgs.config import PipelineConfig, RuntimeConfig, demo_preset
 from sadgs.errors import SadgsError
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import resolve_runtime
 from sadgs.semantic.data import SemanticData
 from sadgs.semantic.lift import LiftState, dense, lift_vectors, read_lift, round_tau, strongest

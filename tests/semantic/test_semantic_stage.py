@@ -15,7 +15,7 @@ from helpers.semantic_tiny_run import H, W, make_tiny_run
 from sadgs.config import RuntimeConfig, demo_preset
 from sadgs.errors import SadgsError
 from sadgs.priors.formats import write_track_mask
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import resolve_runtime
 from sadgs.semantic.head import load_head
 from sadgs.semantic.stage import run_semantic

@@ -57,7 +57,7 @@ def rgb_only_run(demo_run, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def viewer_session(demo_run):
     """One session on the demo run for every viewer test (its text encoder loads once)."""
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
     from sadgs.viewer.session import ViewerSession
 

@@ -16,7 +16,7 @@ from sadgs.errors import SadgsError
 from sadgs.gaussians.ply import load_ply
 from sadgs.pipeline.demo import DEMO_QUERIES
 from sadgs.query.field import SemanticField
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import start_runtime
 from sadgs.viewer.cameras import browser_camera, pose, vertical_fov
 from sadgs.viewer.session import ViewerSession

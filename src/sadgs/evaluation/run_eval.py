@@ -208,7 +208,7 @@ def evaluate_run(
     from sadgs.evaluation.protocols import get_protocol, read_protocol_labels, score_frames
     from sadgs.io import write_json, write_text
     from sadgs.query.field import SemanticField
-    from sadgs.runs import RunFolder
+    from sadgs.run_folder import RunFolder
     from sadgs.runtime import start_runtime
 
     protocol = get_protocol(protocol_name)
@@ -267,7 +267,7 @@ class EvalCommand:
     def run(self) -> int:
         from sadgs.config import with_sections
         from sadgs.errors import SadgsError
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
 
         cfg = with_sections(RunFolder(self.run_dir).load_config(), self)
         evaluation = cfg.evaluation

@@ -30,7 +30,7 @@ class GeometryCommand:
 
     def run(self) -> int:
         from sadgs.geometry.stage import run_geometry
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.runtime import start_runtime
 
         run = RunFolder(self.out)

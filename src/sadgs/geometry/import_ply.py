@@ -47,7 +47,7 @@ from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError, input_error
 from sadgs.gaussians.model import Gaussians
 from sadgs.io import write_json
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera, Scene
 

@@ -182,7 +182,7 @@ def seed_points(scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, images:
                 run: Optional[Any] = None, progress: bool = True) -> PointSet:
     """The initial points `cfg.init` asks for (see `GeometryConfig.init`), at most `initial_budget(cfg)` of
     them (a random subset beyond it); `images` are the training views' photos, `run` the
-    `sadgs.runs.RunFolder` whose RUN/points/ keeps triangulated points. The report says what was done."""
+    `sadgs.run_folder.RunFolder` whose RUN/points/ keeps triangulated points. The report says what was done."""
     rng = np.random.default_rng(cfg.seed)
     method = check_init(scene, cfg)
     if method == "sparse":

@@ -31,7 +31,7 @@ def points_settings(scene: Scene, data_cfg: DataConfig, cfg: TriangulationConfig
 
 def triangulated_points(run: Any, scene: Scene, data_cfg: DataConfig, cfg: TriangulationConfig, images: ImageSource,
                         *, progress: bool = True) -> PointSet:
-    """RUN/points/ of `run` (a `sadgs.runs.RunFolder`): reused when complete with the same settings, else
+    """RUN/points/ of `run` (a `sadgs.run_folder.RunFolder`): reused when complete with the same settings, else
     triangulated and recorded as the run's `points` stage."""
     from sadgs.io import read_json
 
@@ -72,7 +72,7 @@ class PointsCommand:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
 
     def run(self) -> int:
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.scene import load_scene
 
         run = RunFolder(self.out)

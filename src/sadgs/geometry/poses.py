@@ -302,7 +302,7 @@ def summary(report: dict[str, Any]) -> str:
 
 # ---- the run-folder stage --------------------------------------------------------------------------------
 def recorded_source(run: Any) -> str | None:
-    """The source a run's poses stage was made from (a `sadgs.runs.RunFolder`), or None."""
+    """The source a run's poses stage was made from (a `sadgs.run_folder.RunFolder`), or None."""
     return run.manifest().get("stages", {}).get(STAGE, {}).get("metrics", {}).get("source")
 
 
@@ -315,7 +315,7 @@ def check_source(run: Any, source: Path) -> None:
 
 
 def poses_stage(run: Any, source: Path, cfg: PosesConfig, *, progress: bool = True) -> None:
-    """RUN/poses/ of `run` (a `sadgs.runs.RunFolder`) made from `source`, recorded as the run's `poses` stage."""
+    """RUN/poses/ of `run` (a `sadgs.run_folder.RunFolder`) made from `source`, recorded as the run's `poses` stage."""
     out = run.root / STAGE
     with run.stage(STAGE) as record:
         report = make_capture(source, out, cfg, progress=progress)

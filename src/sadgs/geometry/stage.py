@@ -8,7 +8,7 @@ from typing import Any, Optional
 
 from sadgs.config import PipelineConfig, settings_to_resume
 from sadgs.io import write_json
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime
 
 STAGE = "geometry"

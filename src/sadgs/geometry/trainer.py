@@ -49,7 +49,7 @@ class GeometryTrainer:
 
     def __init__(self, scene: Scene, cfg: GeometryConfig, data_cfg: DataConfig, runtime: Runtime, *,
                  points_run: Optional[Any] = None, progress: bool = True):
-        """`points_run`: the `sadgs.runs.RunFolder` whose RUN/points/ keeps (and offers again) points
+        """`points_run`: the `sadgs.run_folder.RunFolder` whose RUN/points/ keeps (and offers again) points
         triangulated for the initialisation; without it they are triangulated in a temporary folder."""
         from sadgs.render import camera_tensors
 

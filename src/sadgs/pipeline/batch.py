@@ -23,7 +23,7 @@ from sadgs.pipeline.batch_manifest import load_manifest
 from sadgs.pipeline.batch_summary import CHART, scene_record, write_summary
 from sadgs.pipeline.runner import Executors, check_parallel_options, run_tasks, say
 from sadgs.pipeline.tasks import Task
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 RESERVED_NAMES = ("summary.json", "summary.md", CHART)
 """Files of the batch folder that a scene's run folder must not take."""

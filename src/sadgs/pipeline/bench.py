@@ -48,7 +48,7 @@ from sadgs.config import (
 from sadgs.pipeline.bench_results import SPEC_NOISE, bench_markdown, bench_table, cell_numbers, plot_bench
 from sadgs.pipeline.bench_variants import DEFAULT_VARIANTS, VARIANTS
 from sadgs.provenance import command_line, machine, source_commit
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.synthetic.spec import FAILURE_MODES
 
 

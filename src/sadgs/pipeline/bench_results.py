@@ -9,7 +9,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 METRICS = (("miou", "mIoU (%)"), ("loc_acc", "loc. acc. (%)"), ("gsfl_fixed_share", "GSFL fixed (% of wrong)"),
            ("gsfl_broken_share", "GSFL broke (% of right)"), ("gsfl_fixed_share_of_fixable", "fixed (% of wrong on objects)"),

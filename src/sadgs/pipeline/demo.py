@@ -27,7 +27,7 @@ from sadgs.config import (
     preset,
     with_sections,
 )
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 DEMO_QUERIES = ("red mug", "egg", "green apple")
 """Queries shown in the report: two of the scene's look-alike pairs (mugs, apples) and a nested object."""

@@ -16,7 +16,7 @@ from typing import Any, Optional
 
 from sadgs.evaluation.aggregation import QUERY_MEAN, SCENE_MEAN
 from sadgs.io import read_json, write_json, write_text
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 MAIN_PROTOCOL = "lerf-ovs"
 """The protocol whose numbers `report.json` lists as the semantic mIoU and localization accuracy."""

@@ -34,7 +34,7 @@ from sadgs.config import (
     with_sections,
 )
 from sadgs.errors import input_error
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime
 
 BYTES_PER_GAUSSIAN = 1300

@@ -18,7 +18,7 @@ from typing import Any, Callable, Optional, TextIO
 from sadgs.errors import SadgsError
 from sadgs.pipeline.batch_summary import scene_record
 from sadgs.pipeline.tasks import Executor, Job, SequentialExecutor, Task, task_complete
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 REFRESH_S = 1.0
 """How often the progress bar re-reads the running tasks' manifests for their current stage."""

@@ -17,7 +17,7 @@ from typing import Any, Callable, Optional, Protocol
 
 from sadgs.config import PipelineConfig
 from sadgs.errors import SadgsError
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 
 
 # ---- one task -------------------------------------------------------------------------------------------

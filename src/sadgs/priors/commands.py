@@ -34,7 +34,7 @@ class PriorsCommand:
         from sadgs.config import differences, preset, with_sections
         from sadgs.errors import SadgsError
         from sadgs.priors.stage import preflight_priors, run_priors
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.runtime import start_runtime
         from sadgs.scene import load_scene
 

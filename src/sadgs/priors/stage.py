@@ -26,7 +26,7 @@ from sadgs.priors.formats import write_descriptions, write_track_mask
 from sadgs.priors.masks import MaskSpec, parse_mask_spec
 from sadgs.priors.preflight import preflight_priors
 from sadgs.priors.tracking import TrackBook, compact_tracks, frame_order, id_maps, import_tracks, track
-from sadgs.runs import RunFolder, text_cache_dir
+from sadgs.run_folder import RunFolder, text_cache_dir
 
 if TYPE_CHECKING:
     import torch

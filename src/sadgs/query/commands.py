@@ -39,7 +39,7 @@ class QueryCommand:
     def run(self) -> int:
         from sadgs.config import with_sections
         from sadgs.query.stage import run_query
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.runtime import start_runtime
 
         cfg = with_sections(RunFolder(self.run_dir).load_config(), self)
@@ -66,7 +66,7 @@ class ExportCommand:
     def run(self) -> int:
         from sadgs.config import with_sections
         from sadgs.query.stage import export_query
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.runtime import start_runtime
 
         cfg = with_sections(RunFolder(self.run_dir).load_config(), self)

@@ -24,7 +24,7 @@ from sadgs.priors.anchors import Anchors, load_anchors
 from sadgs.priors.text_encoders import TextEncoder, get_text_encoder
 from sadgs.query.calibration import Calibration, derive_calibration, named_anchors
 from sadgs.query.relevancy import FoldedQuery, QueryIndependent
-from sadgs.runs import RunFolder, text_cache_dir
+from sadgs.run_folder import RunFolder, text_cache_dir
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
 from sadgs.semantic.head import AnchorMixture, Head

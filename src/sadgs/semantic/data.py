@@ -20,7 +20,7 @@ import torch
 from sadgs.config import PipelineConfig, SemanticConfig
 from sadgs.errors import SadgsError
 from sadgs.priors.anchors import unit_vector
-from sadgs.runs import RunFolder, text_cache_dir
+from sadgs.run_folder import RunFolder, text_cache_dir
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
 from sadgs.semantic.supervision import BACKGROUND, build_label_maps, per_view_texts, read_masks

@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from sadgs.config import SemanticConfig, settings_to_resume
 from sadgs.errors import SadgsError, input_error
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime, start_runtime
 from sadgs.semantic.data import SemanticData
 from sadgs.semantic.lift import lift

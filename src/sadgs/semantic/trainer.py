@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from sadgs.config import PipelineConfig
-from sadgs.runs import RunFolder
+from sadgs.run_folder import RunFolder
 from sadgs.runtime import Runtime
 from sadgs.semantic.data import SemanticData
 from sadgs.semantic.outputs import write_outputs

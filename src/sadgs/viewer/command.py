@@ -37,7 +37,7 @@ class ViewCommand:
 
         from sadgs.config import with_sections
         from sadgs.errors import SadgsError
-        from sadgs.runs import RunFolder
+        from sadgs.run_folder import RunFolder
         from sadgs.runtime import start_runtime
 
         if importlib.util.find_spec("viser") is None:

@@ -24,7 +24,7 @@ from sadgs.errors import SadgsError
 from sadgs.gaussians.model import Gaussians
 from sadgs.query.field import SemanticField, check_query
 from sadgs.query.relevancy import FoldedQuery, segment
-from sadgs.runs import RunFolder, query_slug
+from sadgs.run_folder import RunFolder, query_slug
 from sadgs.runtime import Runtime
 from sadgs.scene.types import Camera
 from sadgs.viewer.splats import COLOUR_MODES, ColourMode, SplatArrays, normalised, pick, recolour, splat_arrays
