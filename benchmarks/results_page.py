@@ -24,13 +24,24 @@ def main() -> int:
     parser.add_argument("page", type=Path, help="the markdown page to write (its figure goes beside it, PAGE.png)")
     parser.add_argument("--title", required=True)
     parser.add_argument("--intro", default="", help="what the reader is looking at (no numbers: they come from the JSON)")
+    parser.add_argument("--paired", nargs="*", default=[], metavar="BASELINE=VARIANT",
+                        help="also tabulate VARIANT's mIoU minus BASELINE's on each seed, per failure mode")
     args = parser.parse_args()
     source = args.bench / "bench.json"
     if not source.is_file():
         print(f"results_page: {source}: no bench.json (run `sadgs bench synthetic --out {args.bench}` first)", file=sys.stderr)
         return 2
+    pairs = [tuple(pair.split("=", 1)) for pair in args.paired]
+    if any(len(pair) != 2 for pair in pairs):
+        print(f"results_page: --paired takes BASELINE=VARIANT, got {args.paired}", file=sys.stderr)
+        return 2
     try:
-        page = results_page(read_json(source), args.title, args.intro, args.page.with_suffix(".png").name)
+        result = read_json(source)
+        unknown = [name for pair in pairs for name in pair if name not in result.get("variants", [])]
+        if unknown:
+            raise ValueError(f"--paired names {unknown[0]!r}, which this bench did not run (it ran: "
+                             f"{', '.join(result.get('variants', []))})")
+        page = results_page(result, args.title, args.intro, args.page.with_suffix(".png").name, pairs)
     except (ValueError, KeyError, SadgsError) as exc:
         print(f"results_page: {source}: {exc}", file=sys.stderr)
         return 2

@@ -62,3 +62,15 @@ def test_a_bench_without_provenance_or_json_is_a_one_line_error(tmp_path):
     (old / "bench.json").write_text("{not json")
     done = run_script(old, tmp_path / "page.md", "--title", "t")
     assert done.returncode == 2 and "not valid JSON" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_paired_differences_are_per_seed_with_their_range(tmp_path):
+    bench = small_bench(tmp_path / "bench")
+    page = tmp_path / "page.md"
+    done = run_script(bench, page, "--title", "t", "--paired", "SAD only=lift+GSFL adaptive")
+    assert done.returncode == 0, done.stderr
+    text = page.read_text()
+    assert "| failure mode | variant − baseline | seed 0 | seed 1 | min | max |" in text
+    assert "| bleeding | lift+GSFL adaptive − SAD only | +4.00 | +4.00 | +4.00 | +4.00 |" in text
+    done = run_script(bench, page, "--title", "t", "--paired", "SAD only=lift")
+    assert done.returncode == 2 and "'lift', which this bench did not run" in done.stderr

@@ -86,6 +86,7 @@ def summary_table(summary: dict[str, dict[str, Any]], variants: Sequence[str],
 
 SPEC_NOISE = "spec"
 """The mode name of cells made with the spec's own noise (no --failures)."""
+SPEC_NOISE_HEADING = {SPEC_NOISE: "the spec’s own noise"}
 
 
 def bench_markdown(result: dict[str, Any], level: int = 1, image: str = "bench.png") -> str:
@@ -94,16 +95,37 @@ def bench_markdown(result: dict[str, Any], level: int = 1, image: str = "bench.p
     hashes = "#" * level
     text = f"{hashes} sadgs bench synthetic ({seeds} seed{'s' if seeds > 1 else ''}, LERF-OVS on the held-out views, mean ± std)\n"
     for mode in result["failures"]:
-        heading = mode if mode != SPEC_NOISE else "the spec’s own noise"
+        heading = SPEC_NOISE_HEADING.get(mode, mode)
         text += f"\n{hashes}# {heading}\n\n{summary_table(result['summary'][mode], result['variants'])}"
     if result["failed"]:
         text += f"\n{hashes}# Tasks that did not complete\n\n" + "".join(f"- **{n}**: {e}\n" for n, e in result["failed"].items())
     return text + f"\n![bench]({image})\n"
 
 
-def results_page(result: dict[str, Any], title: str, intro: str, image: str) -> str:
+def paired_table(result: dict[str, Any], pairs: Sequence[tuple[str, str]], metric: str = "miou") -> str:
+    """Per failure mode and (baseline, variant) pair: the variant's `metric` minus the baseline's on each seed, in
+    points, and the smallest and largest of those differences; – where a seed lacks either cell."""
+    seeds = sorted({seed for mode in result["failures"] for seed in result["per_seed"].get(mode, {})}, key=int)
+    header = ["failure mode", "variant − baseline"] + [f"seed {s}" for s in seeds] + ["min", "max"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    for mode in result["failures"]:
+        cells = result["per_seed"].get(mode, {})
+        for base, variant in pairs:
+            diffs = [None if base not in cells.get(s, {}) or variant not in cells.get(s, {})
+                     or cells[s][base][metric] is None or cells[s][variant][metric] is None
+                     else 100 * (cells[s][variant][metric] - cells[s][base][metric]) for s in seeds]
+            known = [d for d in diffs if d is not None]
+            shown = ["–" if d is None else f"{d:+.2f}" for d in diffs]
+            shown += [f"{min(known):+.2f}", f"{max(known):+.2f}"] if known else ["–", "–"]
+            lines.append("| " + " | ".join([SPEC_NOISE_HEADING.get(mode, mode), f"{variant} − {base}"] + shown) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def results_page(result: dict[str, Any], title: str, intro: str, image: str,
+                 pairs: Sequence[tuple[str, str]] = ()) -> str:
     """A docs/results page: the title, `intro` (what the reader is looking at), the command, commit and machine the
-    bench recorded, then bench.md's tables one heading level down."""
+    bench recorded, the paired mIoU differences per seed for `pairs` (baseline, variant), then bench.md's tables
+    one heading level down."""
     made = result.get("provenance")
     if not made:
         raise ValueError("bench.json has no provenance (written by an older sadgs bench): rerun the bench command")
@@ -111,8 +133,10 @@ def results_page(result: dict[str, Any], title: str, intro: str, image: str) -> 
     where = (f"at commit {made['commit'] or 'unknown (not a git checkout)'} on {start['cpu']}, {start['cores']} cores, "
              f"1-minute load {start['load_1min']} at the start and {end['load_1min']} at the end, "
              f"{made['seconds'] / 60:.0f} minutes in all")
+    paired = (f"## mIoU differences per seed (points, held-out LERF-OVS)\n\n{paired_table(result, pairs)}\n"
+              if pairs else "")
     return (f"# {title}\n\n{intro.strip()}\n\nWritten by `benchmarks/results_page.py` from the `bench.json` of\n\n"
-            f"    {made['command']}\n\n{where}.\n\n" + bench_markdown(result, level=2, image=image))
+            f"    {made['command']}\n\n{where}.\n\n" + paired + bench_markdown(result, level=2, image=image))
 
 
 def plot_bench(path: Path, summary: dict[str, dict[str, dict]], variants: Sequence[str]) -> None:
