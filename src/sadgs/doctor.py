@@ -56,7 +56,7 @@ def prove_sam2() -> str:
     from sam2.build_sam import build_sam2
 
     from sadgs.config import PriorsConfig
-    from sadgs.priors.masks import sam2_generator, sam2_resolution_overrides
+    from sadgs.priors.sam_models import sam2_generator, sam2_resolution_overrides
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny tensors: thread hand-offs cost more than the work

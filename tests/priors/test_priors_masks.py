@@ -11,17 +11,8 @@ import pytest
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.masks import (
-    build_sam2_model,
-    build_sam_model,
-    grid_iou,
-    mask_grid,
-    masks_to_id_map,
-    nms_masks,
-    paint_id_map,
-    parse_mask_spec,
-    sam2_config_for,
-)
+from sadgs.priors.masks import grid_iou, mask_grid, masks_to_id_map, nms_masks, paint_id_map, parse_mask_spec
+from sadgs.priors.sam_models import build_sam2_model, build_sam_model, sam2_config_for
 
 
 def box(h, w, y0, y1, x0, x1):

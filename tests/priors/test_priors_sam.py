@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from sadgs.config import PriorsConfig
-from sadgs.priors.masks import detect, sam_generator
+from sadgs.priors.masks import detect
+from sadgs.priors.sam_models import sam_generator
 from tiny_models import tiny_sam
 
 torch = pytest.importorskip("torch")

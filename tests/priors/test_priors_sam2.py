@@ -8,7 +8,7 @@ import pytest
 
 from sadgs.config import PriorsConfig
 from sadgs.errors import SadgsError
-from sadgs.priors.masks import build_sam2_model
+from sadgs.priors.sam_models import build_sam2_model
 from sadgs.priors.tracking import Sam2Propagator, TrackBook, id_maps, track
 from tiny_models import TINY_SAM2_CONFIG as TINY
 
@@ -85,7 +85,7 @@ def test_sam2_input_transforms_run_eagerly_and_the_class_is_put_back(tiny_sam2_c
     from sam2.sam2_image_predictor import SAM2ImagePredictor
     from torchvision.transforms import functional as TF
 
-    from sadgs.priors.masks import eager_sam2_transforms
+    from sadgs.priors.sam_models import eager_sam2_transforms
 
     model = build_sam2_model(tiny_sam2_checkpoint, TINY, "cpu", image_size=SIZE)
     original = predictor_module.SAM2Transforms

@@ -25,12 +25,11 @@ from sadgs.priors.describers import parse_describer_spec
 from sadgs.priors.vlm_openai import check_openai_server
 from sadgs.priors.vlm_qwen import check_qwen_folder
 from sadgs.priors.formats import read_descriptions
-from sadgs.priors.masks import (
-    MaskSpec,
+from sadgs.priors.masks import MaskSpec, parse_mask_spec
+from sadgs.priors.sam_models import (
     check_sam2_checkpoint,
     check_sam2_route,
     check_sam_checkpoint,
-    parse_mask_spec,
     sam2_config_for,
     sam2_resolution_overrides,
 )

@@ -49,7 +49,8 @@ def tracked_masks(
         )
         return maps, mapping, order, stats
 
-    from sadgs.priors.masks import build_sam2_model, build_sam_model, detect, sam2_generator, sam_generator, segments
+    from sadgs.priors.masks import detect, segments
+    from sadgs.priors.sam_models import build_sam2_model, build_sam_model, sam2_generator, sam_generator
     from sadgs.priors.tracking import Sam2Propagator
     from sadgs.scene import load_image
 
