@@ -10,7 +10,8 @@ import pytest
 from helpers.synth_fixtures import small_scene
 
 from sadgs.priors.formats import read_track_mask
-from sadgs.synthetic.spec import FAILURE_MODES, only_failures
+from sadgs.synthetic.spec import only_failures
+from sadgs.synthetic.tracker_spec import FAILURE_MODES
 from sadgs.synthetic.tracker_noise import simulate_tracker
 
 

@@ -49,7 +49,7 @@ from sadgs.pipeline.bench_results import SPEC_NOISE, bench_markdown, bench_table
 from sadgs.pipeline.bench_variants import DEFAULT_VARIANTS, VARIANTS
 from sadgs.provenance import command_line, machine, source_commit
 from sadgs.run_folder import RunFolder
-from sadgs.synthetic.spec import FAILURE_MODES
+from sadgs.synthetic.tracker_spec import FAILURE_MODES
 
 
 FAILURE_CHOICES = FAILURE_MODES + ("all",)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from sadgs.synthetic.mask_noise import bleed, disc, far_side, leak, touching_pairs
 from sadgs.synthetic.spec import SceneSpec
 
 
@@ -90,75 +91,10 @@ def _switch_runs(spec: SceneSpec, visible: np.ndarray, rng: np.random.Generator)
     return runs
 
 
-def _leak(mask: np.ndarray, rng: np.random.Generator, grow: tuple[int, int]) -> int:
-    """Grow every track's region by a random number of pixels in `grow` into other tracks' pixels, in place.
-    A pixel goes to the nearest foreign track whose grown region covers it. Returns the pixels changed."""
-    present = [int(t) for t in np.unique(mask) if t != 0]
-    best = np.full(mask.shape, np.inf)
-    winner = np.zeros(mask.shape, dtype=mask.dtype)
-    for track in present:
-        reach = int(rng.integers(grow[0], grow[1] + 1))
-        dist = ndimage.distance_transform_edt(mask != track)
-        take = (mask != 0) & (mask != track) & (dist <= reach) & (dist < best)
-        best[take] = dist[take]
-        winner[take] = track
-    changed = winner != 0
-    mask[changed] = winner[changed]
-    return int(changed.sum())
-
-
-def _far_side(region: np.ndarray, rng: np.random.Generator, share_range: tuple[float, float]) -> np.ndarray:
-    """The pixels of `region` beyond a straight cut across a random direction, holding a random share of them."""
-    rows, cols = np.nonzero(region)
-    angle = rng.uniform(0.0, 2.0 * np.pi)
-    share = rng.uniform(*share_range)
-    along = rows * np.sin(angle) + cols * np.cos(angle)
-    keep = int(round(share * rows.size))
-    part = np.zeros(region.shape, dtype=bool)
-    if keep > 0:
-        beyond = np.argsort(along, kind="stable")[-keep:]
-        part[rows[beyond], cols[beyond]] = True
-    return part
-
-
-def _touching_pairs(ids: np.ndarray) -> list[tuple[int, int]]:
-    """Pairs (a < b) of object ids whose pixels are 4-neighbours somewhere in the frame."""
-    pairs = set()
-    for a, b in ((ids[:, :-1], ids[:, 1:]), (ids[:-1, :], ids[1:, :])):
-        edge = (a != b) & (a > 0) & (b > 0)
-        lo, hi = np.minimum(a[edge], b[edge]), np.maximum(a[edge], b[edge])
-        pairs.update(zip(lo.tolist(), hi.tolist()))
-    return sorted(pairs)
-
-
-def _bleed(mask: np.ndarray, depth: np.ndarray, rng: np.random.Generator, band: tuple[int, int], step: float) -> np.ndarray:
-    """Every track's region spills up to a random band width onto the pixels around it that lie behind it (true
-    depth ≥ the nearest region pixel's + `step`), in place; a pixel goes to the nearest such track. Returns the
-    changed pixels."""
-    present = [int(t) for t in np.unique(mask) if t != 0]
-    best = np.full(mask.shape, np.inf)
-    winner = np.zeros(mask.shape, dtype=mask.dtype)
-    for track in present:
-        reach = int(rng.integers(band[0], band[1] + 1))
-        dist, (near_r, near_c) = ndimage.distance_transform_edt(mask != track, return_indices=True)
-        behind = depth >= depth[near_r, near_c] + step
-        take = (mask != track) & (dist <= reach) & behind & (dist < best)
-        best[take] = dist[take]
-        winner[take] = track
-    changed = winner != 0
-    mask[changed] = winner[changed]
-    return changed
-
-
 def _chosen_frames(rng: np.random.Generator, eligible: list[int], fraction: float, enabled: bool) -> list[int]:
     """Exactly round(fraction · len(eligible)) of the eligible frames, at random, sorted."""
     n = int(round(fraction * len(eligible))) if enabled else 0
     return sorted(int(eligible[i]) for i in rng.choice(len(eligible), size=n, replace=False)) if n else []
-
-
-def _disc(shape: tuple[int, int], row: int, col: int, radius: int) -> np.ndarray:
-    rr, cc = np.ogrid[: shape[0], : shape[1]]
-    return (rr - row) ** 2 + (cc - col) ** 2 <= radius * radius
 
 
 def _assign_tracks(
@@ -212,7 +148,7 @@ def _apply_splits(
             free = np.setdiff1d(np.arange(1, 256), np.array(sorted(owner) + sorted(part_track.values())))
             part_track[k] = int(rng.choice(free))
             owner[part_track[k]] = k + 1
-        part = _far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng, cfg.part_fraction)
+        part = far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng, cfg.part_fraction)
         masks[f][part] = part_track[k]
         split_px[f] = int(part.sum())
         splits.append({"frame": f, "object": spec.objects[k].name, "track": part_track[k], "px": split_px[f].item()})
@@ -229,7 +165,7 @@ def _apply_merges(
     n_frames = len(masks)
     merged_px = np.zeros(n_frames, dtype=np.int64)
     merges: list[dict] = []
-    touching = {f: [(a, b) for a, b in _touching_pairs(gt_ids[f]) if visible[f, a - 1] and visible[f, b - 1]] for f in range(n_frames)}
+    touching = {f: [(a, b) for a, b in touching_pairs(gt_ids[f]) if visible[f, a - 1] and visible[f, b - 1]] for f in range(n_frames)}
     merge_frames = _chosen_frames(rng, [f for f in range(n_frames) if touching[f]], cfg.frame_fraction, cfg.enabled)
     for f in merge_frames:
         pair = touching[f][int(rng.integers(len(touching[f])))]
@@ -257,7 +193,7 @@ def _apply_inconsistencies(
         k = int(rng.choice(objects))
         dist = ndimage.distance_transform_edt(gt_ids[f] != k + 1)
         other = min((j for j in objects if j != k), key=lambda j: (float(dist[gt_ids[f] == j + 1].min()), j))
-        part = _far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng, inc.part_fraction)
+        part = far_side((masks[f] == track_of[f, k]) & (gt_ids[f] == k + 1), rng, inc.part_fraction)
         masks[f][part] = track_of[f, other]
         inconsistent_px[f] = int(part.sum())
         inconsistencies.append({"frame": f, "object": spec.objects[k].name, "given_to": spec.objects[other].name,
@@ -268,7 +204,7 @@ def _apply_inconsistencies(
 def _apply_bleeding(
     spec: SceneSpec, masks: list[np.ndarray], gt_ids: list[np.ndarray], gt_depth: list[np.ndarray] | None, rng: np.random.Generator
 ) -> tuple[list[int], np.ndarray, np.ndarray]:
-    """Boundary bleeding across depth edges, in place, in the chosen frames (`_bleed`). Returns the bleed frames
+    """Boundary bleeding across depth edges, in place, in the chosen frames (`bleed`). Returns the bleed frames
     and the pixels bled per frame, all and onto ground-truth background."""
     bl = spec.tracker.bleeding
     n_frames = len(masks)
@@ -278,21 +214,21 @@ def _apply_bleeding(
     if bleed_frames and gt_depth is None:
         raise ValueError("tracker bleeding needs the true depth of every frame")
     for f in bleed_frames:
-        changed = _bleed(masks[f], gt_depth[f], rng, bl.band_px, bl.min_depth_step)
+        changed = bleed(masks[f], gt_depth[f], rng, bl.band_px, bl.min_depth_step)
         bled_px[f] = int(changed.sum())
         bled_onto_background_px[f] = int((changed & (gt_ids[f] == 0)).sum())
     return bleed_frames, bled_px, bled_onto_background_px
 
 
 def _apply_leakage(spec: SceneSpec, masks: list[np.ndarray], rng: np.random.Generator) -> tuple[list[int], np.ndarray]:
-    """Boundary leakage, in place, in the chosen frames (`_leak`). Returns the leak frames and the pixels leaked per frame."""
+    """Boundary leakage, in place, in the chosen frames (`leak`). Returns the leak frames and the pixels leaked per frame."""
     leak_cfg = spec.tracker.leakage
     n_frames = len(masks)
     n_leak = int(round(leak_cfg.frame_fraction * n_frames)) if leak_cfg.enabled else 0
     leak_frames = sorted(int(f) for f in rng.choice(n_frames, size=n_leak, replace=False))
     leaked = np.zeros(n_frames, dtype=np.int64)
     for f in leak_frames:
-        leaked[f] = _leak(masks[f], rng, leak_cfg.grow_px)
+        leaked[f] = leak(masks[f], rng, leak_cfg.grow_px)
     return leak_frames, leaked
 
 
@@ -325,7 +261,7 @@ def _apply_spurious(spec: SceneSpec, masks: list[np.ndarray], gt_ids: list[np.nd
             track = int(rng.choice(present)) if present else 0
             if centre < 0 or track == 0:
                 continue
-            blob = _disc(masks[f].shape, *divmod(centre, masks[f].shape[1]), radius) & (gt_ids[f] == 0) & (masks[f] == 0)
+            blob = disc(masks[f].shape, *divmod(centre, masks[f].shape[1]), radius) & (gt_ids[f] == 0) & (masks[f] == 0)
             masks[f][blob] = track
             spurious_px[f] += int(blob.sum())
             spurious_blobs[f] += 1

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sadgs.synthetic.geometry import Primitive, cast_rays, matmul, shade
+from sadgs.synthetic.geometry import Primitive, cast_rays, matmul
+from sadgs.synthetic.shading import shade
 from sadgs.synthetic.spec import SceneSpec
 from sadgs.scene.types import Camera
 
