@@ -54,6 +54,7 @@ from sadgs.synthetic.tracker_spec import FAILURE_MODES
 
 FAILURE_CHOICES = FAILURE_MODES + ("all",)
 
+
 def variant_slug(name: str) -> str:
     slug = "".join(c if c.isalnum() else "_" for c in name.lower().replace("∇", "grad")).strip("_")
     while "__" in slug:

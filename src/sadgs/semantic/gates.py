@@ -148,8 +148,21 @@ def refine_labels(
     return Refinement(refined, candidates, accepted, accepted & (k_star != labels), acceptance, clear_margin)
 
 
+def score_view(cfg: GSFLConfig, projected: torch.Tensor, labels: torch.Tensor, depth: torch.Tensor,
+               foreground: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(similarity (P, K) to the anchors, C (P,)) of one view's Ω with the configured geometric term."""
+    edge = depth_edge(depth, cfg.depth_term).reshape(-1)[foreground]
+    similarity = anchor_similarity(projected, anchors)
+    return similarity, consistency_score(similarity, labels, edge, geometric_lambda(cfg))
+
+
 # ---- adaptive gates ---------------------------------------------------------------------------------
 ADAPTIVE_PARTS = ("relative-gate1", "pair-margin", "background")
+
+
+def adaptive_parts(cfg: GSFLConfig) -> frozenset[str]:
+    """The adaptive parts this config runs: none under the paper's gates, else all but `adaptive_without`."""
+    return frozenset() if cfg.gates == "paper" else frozenset(ADAPTIVE_PARTS) - set(cfg.adaptive_without)
 
 
 @dataclass
@@ -236,17 +249,16 @@ def relabel_view(
 
     `paper`: Algorithm 1 with `tau_conf`, τ_acc and δ. `adaptive`: the module docstring's rules; a pixel
     relabelled to background gets label K = len(anchors) (with `background` given and the part on)."""
-    edge = depth_edge(depth, cfg.depth_term).reshape(-1)[foreground]
-    similarity = anchor_similarity(projected, anchors)
-    score = consistency_score(similarity, labels, edge, geometric_lambda(cfg))
+    similarity, score = score_view(cfg, projected, labels, depth, foreground, anchors)
     gates = dict(tau_acc=cfg.tau_acc, gate1=cfg.gate1, gate2=cfg.gate2, gate3=cfg.gate3)
     if cfg.gates == "paper":
         return refine_labels(similarity, labels, score, tau_conf=tau_conf, margin=cfg.margin, **gates), score
-    parts = set(ADAPTIVE_PARTS) - set(cfg.adaptive_without)
+    parts = adaptive_parts(cfg)
     vectors, extra = anchors, None
     if "background" in parts and background is not None:
-        vectors = torch.cat([anchors, background.vector.reshape(1, -1).to(anchors)])
-        similarity = torch.cat([similarity, anchor_similarity(projected, background.vector.reshape(1, -1).to(anchors))], 1)
+        row = background.vector.reshape(1, -1).to(anchors)
+        vectors = torch.cat([anchors, row])
+        similarity = torch.cat([similarity, anchor_similarity(projected, row)], 1)
         extra = {len(anchors): background.own_similarity}
     gate1_score = relative_consistency(score, labels, vectors) if "relative-gate1" in parts else score
     margin = pair_margin(vectors, class_spread(similarity, labels, extra)) if "pair-margin" in parts else cfg.margin

@@ -16,11 +16,10 @@ from sadgs.config import GSFLConfig
 from sadgs.semantic.gates import (
     BackgroundTarget,
     Refinement,
+    adaptive_parts,
     anchor_similarity,
-    consistency_score,
-    depth_edge,
-    geometric_lambda,
     relabel_view,
+    score_view,
 )
 from sadgs.semantic.truth import count_truth
 
@@ -173,14 +172,9 @@ class GeoSemanticFeedback:
         self.rows: list[GSFLRow] = []
 
     @property
-    def depth_lambda(self) -> float:
-        """λ of the configured geometric term."""
-        return geometric_lambda(self.cfg)
-
-    @property
     def wants_background(self) -> bool:
         """Whether `refine` can use the view's background (adaptive gates with the background part on)."""
-        return self.cfg.gates == "adaptive" and "background" not in self.cfg.adaptive_without
+        return "background" in adaptive_parts(self.cfg)
 
     def background(self, projected_background: torch.Tensor | None) -> BackgroundTarget | None:
         """The view's background target: the preset's background target where there is one, else the normalised
@@ -218,8 +212,7 @@ class GeoSemanticFeedback:
             return ViewFeedback(labels, empty, torch.ones_like(labels, dtype=torch.bool), float("nan"), 0.0, tau,
                                 active, None)
         if not active:
-            edge = depth_edge(depth, self.cfg.depth_term).reshape(-1)[foreground]
-            score = consistency_score(anchor_similarity(projected.detach(), self.anchors), labels, edge, self.depth_lambda)
+            _, score = score_view(self.cfg, projected.detach(), labels, depth, foreground, self.anchors)
             return ViewFeedback(labels, self.anchors[labels.long()], torch.ones_like(labels, dtype=torch.bool),
                                 float(score.mean()), 0.0, tau, False, None)
         refinement, score = relabel_view(self.cfg, tau, projected.detach(), labels, depth, foreground, self.anchors,
